@@ -1,0 +1,55 @@
+# The nightly conversion: every CAD file in sample_cad/ to glTF in out/.
+# Schema and precedence: see the docstring of prep/config.py. Paths are relative to this
+# file, so the job runs the same from any working directory.
+#
+#   prep nightly configs/nightly.yaml                   # the default profile (review)
+#   prep nightly configs/nightly.yaml --profile final   # a release build
+
+inputs: [../sample_cad]
+output: ../out
+
+# review is the default because it is what designers look at every morning; draft is for
+# checking that the pipeline runs at all, final for what leaves the house.
+profile: review
+profiles:
+  draft:  {chord_tolerance_mm: 0.5, angle_deg: 30}
+  review: {chord_tolerance_mm: 0.1, angle_deg: 20}
+  final:
+    chord_tolerance_mm: 0.02
+    angle_deg: 10
+    # A profile's overrides replace the top-level list. Without this, the rim's 0.05 mm
+    # below would be looser than final's 0.02 mm: highlights on a rim are the first thing
+    # reviewers notice, so rims stay tighter than the rest in every profile.
+    overrides:
+      - match: [rim*, felge*, wheel*]
+        chord_tolerance_mm: 0.01
+      - match: [body*, karosserie*, lack*, paint*]
+        chord_tolerance_mm: 0.2
+        max_edge_length_mm: null
+
+tessellation:
+  # Measured and refined per face: the tolerance is what the file gets, not a hint.
+  guarantee: true
+  # Per part: a request predicted to need more fails with a suggested tolerance instead
+  # of exhausting the CI machine's memory.
+  max_triangles: 5000000
+  max_seconds: 300
+  mesh_algo: delabella   # measured faster than watson on the samples
+
+# Matched against part (prototype) names, case-insensitively; the first match wins, and a
+# glob must match the whole name ("rim*" takes rim_FL, not front_rim).
+overrides:
+  # Polished rims show every facet in reflections.
+  - match: [rim*, felge*, wheel*]
+    chord_tolerance_mm: 0.05
+  # Large painted panels: at the base tolerance they would eat most of the triangle
+  # budget, and their curvature is gentle enough that 0.2 mm does not show.
+  - match: [body*, karosserie*, lack*, paint*]
+    chord_tolerance_mm: 0.2
+    max_edge_length_mm: null
+
+material: null
+# OCCT already meshes each part with parallel threads and CI has 2 cores: more parts at
+# once would only oversubscribe them.
+jobs: 1
+validate_gltf: false

@@ -1,0 +1,419 @@
+"""Read STEP (AP203/214/242) and IGES files into an assembly of B-rep prototypes.
+
+In:  a file path; the format is recognised by content (the extension is only a hint), and
+     gzip-compressed files are unpacked first.
+Out: `CadModel`: the assembly tree (`prep.part.Node`, leaves referencing prototypes), the
+     prototypes (`CadPrototype`: an OCCT shape, its faces in a fixed order, names, colours),
+     the file's own unit and its worst edge tolerance.
+Units: millimetres. The XCAF document's length unit is set to mm, so OCCT scales the file's
+unit (inch, metre, ...) while transferring.
+
+This module and `prep.tessellate` are the only ones that import OCP.
+"""
+
+from __future__ import annotations
+
+import gzip
+import os
+import re
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from OCP.BRep import BRep_Builder
+from OCP.IFSelect import IFSelect_ReturnStatus
+from OCP.IGESCAFControl import IGESCAFControl_Reader
+from OCP.Interface import Interface_Static
+from OCP.Message import Message, Message_Gravity
+from OCP.Quantity import Quantity_ColorRGBA
+from OCP.ShapeAnalysis import ShapeAnalysis_ShapeTolerance
+from OCP.STEPCAFControl import STEPCAFControl_Reader
+from OCP.TCollection import TCollection_AsciiString, TCollection_ExtendedString
+from OCP.TColStd import TColStd_SequenceOfAsciiString
+from OCP.TDataStd import TDataStd_Name
+from OCP.TDF import TDF_Label, TDF_LabelSequence, TDF_Tool
+from OCP.TDocStd import TDocStd_Document
+from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE
+from OCP.TopExp import TopExp
+from OCP.TopLoc import TopLoc_Location
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
+from OCP.TopTools import TopTools_IndexedMapOfShape
+from OCP.XCAFDoc import XCAFDoc_ColorTool, XCAFDoc_ColorType, XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
+
+from .errors import CadReadError
+from .part import Node
+
+SNIFF_BYTES = 64 * 1024
+
+# OCCT's translators print progress ("Total number of loaded entities") to stdout, which
+# would corrupt prep's own output; keep only its failures.
+for _printer in Message.DefaultMessenger_s().Printers():
+    _printer.SetTraceLevel(Message_Gravity.Message_Fail)
+CAD_SUFFIXES = (".stp", ".step", ".igs", ".iges")
+# Names OCCT or the exporter make up when the file has none.
+_UNINFORMATIVE = re.compile(r"^(NAUO\d*|=>\[[0-9:]*\]|None|SOLID|SHELL|COMPOUND)$")
+
+# Colour kinds in the order they win: a surface colour is what a renderer shows; a generic
+# colour applies to everything; a curve colour says nothing about faces.
+_COLOR_TYPES = (XCAFDoc_ColorType.XCAFDoc_ColorSurf, XCAFDoc_ColorType.XCAFDoc_ColorGen)
+
+
+@dataclass(frozen=True, eq=False)
+class CadPrototype:
+    """One shape that the assembly places one or more times.
+
+    Attributes:
+        name: UTF-8 name of the part (product) or the file stem.
+        shape: the OCCT shape in its own frame (location moved to the nodes), mm.
+        faces: the shape's faces, deduplicated, in the order every later stage indexes them.
+        face_colors: (n_faces, 4) float32 linear RGBA; NaN rows where a face has no colour.
+        color: (4,) float32 linear RGBA of the part, or None.
+    """
+
+    name: str
+    shape: TopoDS_Shape
+    faces: tuple
+    face_colors: np.ndarray
+    color: np.ndarray | None
+
+
+@dataclass(frozen=True, eq=False)
+class CadModel:
+    """A read CAD file.
+
+    Attributes:
+        source: the path read.
+        format: "step" or "iges" (by content).
+        unit: the file's own length unit name as written ("mm", "inch", "m", ...).
+        nodes, roots: the assembly tree; leaves reference `prototypes` by index.
+        prototypes: unique shapes.
+        max_edge_tolerance_mm: the worst edge tolerance stored in the file (OCCT's
+            ShapeAnalysis): no mesh can be closer to the model than this.
+    """
+
+    source: str
+    format: str
+    unit: str
+    nodes: tuple[Node, ...]
+    roots: tuple[int, ...]
+    prototypes: tuple[CadPrototype, ...]
+    max_edge_tolerance_mm: float
+
+
+# --------------------------------------------------------------------------- sniffing
+
+def sniff_format(path: str | os.PathLike) -> str:
+    """Return "step" or "iges" from the file's content, or raise CadReadError.
+
+    Checks that the file is complete (a STEP file must end with END-ISO-10303-21;, an IGES
+    file with its Terminate record), because OCCT reads a truncated file without complaint
+    and silently returns part of the model.
+    """
+    path = str(path)
+    try:
+        size = os.path.getsize(path)
+        with open(path, "rb") as fh:
+            head = fh.read(SNIFF_BYTES)
+            fh.seek(max(0, size - 4096))
+            tail = fh.read()
+    except OSError as err:
+        raise CadReadError(f"cannot read file ({err.strerror})", path) from err
+    if size == 0 or not head.strip():
+        raise CadReadError("file is empty", path)
+    if head[:2] == b"\x1f\x8b":
+        return "gzip"
+    # Comments may precede the header (one corpus file starts with /* ... */).
+    text = re.sub(rb"/\*.*?\*/", b"", head, flags=re.S).lstrip()
+    if text.startswith(b"ISO-10303-21"):
+        if b"END-ISO-10303-21" not in tail:
+            raise CadReadError("truncated STEP file: no END-ISO-10303-21; terminator", path)
+        return "step"
+    lines = [ln for ln in head.splitlines() if ln.strip()]
+    if lines and len(lines[0]) >= 73 and lines[0][72:73] in (b"S", b"G"):
+        last = [ln for ln in tail.splitlines() if ln.strip()]
+        if not last or len(last[-1]) < 73 or last[-1][72:73] != b"T":
+            raise CadReadError("truncated IGES file: no Terminate (T) record at the end", path)
+        return "iges"
+    if b"ISO-10303-28" in head[:2000] or b"<?xml" in head[:100]:
+        raise CadReadError("STEP-XML (ISO 10303-28) is not supported; export ISO 10303-21", path)
+    start = head[:16].decode("latin-1")
+    raise CadReadError(f"not a STEP or IGES file (starts with {start!r})", path)
+
+
+def find_cad_files(inputs) -> list[Path]:
+    """Expand files and directories (recursively, any case of .stp .step .igs .iges) into a
+    sorted, de-duplicated list. A named file is taken whatever its extension."""
+    out: list[Path] = []
+    for item in inputs:
+        p = Path(item)
+        if p.is_dir():
+            out.extend(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in CAD_SUFFIXES)
+        else:
+            out.append(p)
+    seen, unique = set(), []
+    for p in sorted(out, key=lambda q: str(q)):
+        key = os.path.realpath(p)
+        if key not in seen:
+            seen.add(key)
+            unique.append(p)
+    return unique
+
+
+# --------------------------------------------------------------------------- names
+
+def decode_name(raw: str, codepage: str = "auto") -> str:
+    """Turn a name OCCT decoded byte-for-byte as ISO 8859-1 into proper text.
+
+    OCCT is told to read STEP strings as ISO 8859-1 because that is byte-transparent: every
+    byte survives as one code point, so the original bytes can be recovered here. Strings
+    that came through STEP's \\X2\\ escapes hold real code points above 255 and are kept.
+    "auto" takes UTF-8 when the bytes are valid UTF-8; otherwise Windows-1251 when most
+    letters are high bytes (Cyrillic words), else Windows-1252 (Western names with the odd
+    umlaut).
+    """
+    try:
+        data = raw.encode("latin-1")
+    except UnicodeEncodeError:
+        return raw
+    if data.isascii():
+        return raw
+    if codepage != "auto":
+        return data.decode(codepage, errors="replace")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        pass
+    letters = [b for b in data if chr(b).isalpha() or b >= 0xC0]
+    high = sum(1 for b in letters if b >= 0xC0)
+    if letters and high / len(letters) > 0.5:
+        return data.decode("cp1251", errors="replace")
+    return data.decode("cp1252", errors="replace")
+
+
+def _label_name(label: TDF_Label, codepage: str) -> str:
+    attr = TDataStd_Name()
+    if label.FindAttribute(TDataStd_Name.GetID_s(), attr):
+        return decode_name(attr.Get().ToExtString(), codepage).strip()
+    return ""
+
+
+def _label_key(label: TDF_Label) -> str:
+    entry = TCollection_AsciiString()
+    TDF_Tool.Entry_s(label, entry)
+    return entry.ToCString()
+
+
+def _label_color(label: TDF_Label) -> np.ndarray | None:
+    rgba = Quantity_ColorRGBA()
+    for kind in _COLOR_TYPES:
+        if XCAFDoc_ColorTool.GetColor_s(label, kind, rgba):
+            rgb = rgba.GetRGB()
+            return np.array([rgb.Red(), rgb.Green(), rgb.Blue(), rgba.Alpha()], dtype=np.float32)
+    return None
+
+
+def _location_matrix(loc: TopLoc_Location) -> np.ndarray:
+    trsf = loc.Transformation()
+    m = np.eye(4)
+    for i in range(3):
+        for j in range(4):
+            m[i, j] = trsf.Value(i + 1, j + 1)
+    return m
+
+
+# --------------------------------------------------------------------------- reading
+
+def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
+    """Read a STEP or IGES file through OCCT's XCAF into a `CadModel` in mm.
+
+    Raises CadReadError (one line, naming the file) for empty, truncated, non-CAD or
+    unreadable files and for files that transfer no shape.
+    """
+    path = str(path)
+    fmt = sniff_format(path)
+    if fmt == "gzip":
+        with tempfile.TemporaryDirectory(prefix="prep-gz-") as tmp:
+            plain = os.path.join(tmp, Path(path).stem)
+            try:
+                with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
+                    shutil.copyfileobj(src, dst)
+            except (OSError, EOFError) as err:
+                raise CadReadError(f"corrupt gzip data ({err})", path) from err
+            model = read_cad(plain, codepage=codepage)
+        return CadModel(path, model.format, model.unit, model.nodes, model.roots,
+                        model.prototypes, model.max_edge_tolerance_mm)
+
+    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
+    # Work in mm whatever the file says: OCCT scales on transfer to the document's unit.
+    XCAFDoc_DocumentTool.SetLengthUnit_s(doc, 0.001)
+    if fmt == "step":
+        reader = STEPCAFControl_Reader()
+        # Byte-transparent decoding; decode_name() recovers the real text afterwards.
+        Interface_Static.SetCVal_s("read.step.codepage", "iso8859-1")
+    else:
+        reader = IGESCAFControl_Reader()
+    reader.SetNameMode(True)
+    reader.SetColorMode(True)
+    reader.SetLayerMode(True)
+    try:
+        status = reader.ReadFile(path)
+    except Exception as err:  # OCCT raises Standard_Failure subclasses on malformed data
+        raise CadReadError(f"OCCT could not parse the {fmt.upper()} file ({err})", path) from err
+    if status != IFSelect_ReturnStatus.IFSelect_RetDone:
+        raise CadReadError(f"OCCT could not parse the {fmt.upper()} file (status {status.name})", path)
+    try:
+        ok = reader.Transfer(doc)
+    except Exception as err:
+        raise CadReadError(f"OCCT failed to transfer the entities ({err})", path) from err
+    if not ok:
+        raise CadReadError("no entity could be transferred to a shape (unreadable entities)", path)
+
+    unit = _file_unit(reader, fmt)
+    shape_tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
+    free = TDF_LabelSequence()
+    shape_tool.GetFreeShapes(free)
+    labels = [free.Value(i) for i in range(1, free.Length() + 1)]
+    builder = _TreeBuilder(Path(path).stem, codepage)
+    if fmt == "iges":
+        # IGES has no product structure: a file of loose patches is one part to be sewn.
+        builder.add_merged(labels)
+    else:
+        for label in labels:
+            idx = builder.add_label(label, parent_color=None)
+            if idx is not None:
+                builder.roots.append(idx)
+    if not builder.prototypes or all(len(p.faces) == 0 for p in builder.prototypes):
+        raise CadReadError("file holds no surface geometry (zero faces after transfer)", path)
+
+    tol = 0.0
+    for proto in builder.prototypes:
+        if proto.faces:
+            tol = max(tol, ShapeAnalysis_ShapeTolerance().Tolerance(proto.shape, 1, TopAbs_EDGE))
+    return CadModel(path, fmt, unit, tuple(builder.nodes), tuple(builder.roots),
+                    tuple(builder.prototypes), float(tol))
+
+
+def _file_unit(reader, fmt: str) -> str:
+    try:
+        if fmt == "step":
+            lengths, angles, solids = (TColStd_SequenceOfAsciiString() for _ in range(3))
+            reader.Reader().FileUnits(lengths, angles, solids)
+            if lengths.Length():
+                return lengths.Value(1).ToCString().lower() or "mm"
+        else:
+            name = reader.IGESModel().GlobalSection().UnitName()
+            if name is not None:
+                return name.ToCString().strip().lower() or "mm"
+    except Exception:  # the unit name is informative only; the scaling is OCCT's
+        pass
+    return "mm"
+
+
+class _TreeBuilder:
+    """Walks XCAF labels into Nodes and de-duplicated prototypes."""
+
+    def __init__(self, stem: str, codepage: str):
+        self.stem = stem
+        self.codepage = codepage
+        self.nodes: list[Node] = []
+        self.roots: list[int] = []
+        self.prototypes: list[CadPrototype] = []
+        self._proto_index: dict[tuple, int] = {}
+
+    def _new_node(self, name, matrix, children=(), part=None) -> int:
+        self.nodes.append(Node(name, matrix, tuple(children), part))
+        return len(self.nodes) - 1
+
+    def add_label(self, label: TDF_Label, parent_color) -> int | None:
+        """Add the subtree of a free shape or a component label; returns its node index."""
+        if XCAFDoc_ShapeTool.IsReference_s(label):
+            ref = TDF_Label()
+            XCAFDoc_ShapeTool.GetReferredShape_s(label, ref)
+            matrix = _location_matrix(XCAFDoc_ShapeTool.GetLocation_s(label))
+            name = _label_name(label, self.codepage)
+            if _UNINFORMATIVE.match(name):
+                name = ""  # the prototype's name says more than "NAUO3" or "=>[0:1:1:2]"
+            color = _label_color(label)
+            return self._add_definition(ref, matrix, name, color if color is not None else parent_color)
+        return self._add_definition(label, np.eye(4), None, parent_color)
+
+    def _add_definition(self, label, matrix, instance_name, inherited_color) -> int | None:
+        name = _label_name(label, self.codepage)
+        if not name or _UNINFORMATIVE.match(name):
+            name = self.stem
+        own_color = _label_color(label)
+        color = inherited_color if inherited_color is not None else own_color
+        if XCAFDoc_ShapeTool.IsAssembly_s(label):
+            comps = TDF_LabelSequence()
+            XCAFDoc_ShapeTool.GetComponents_s(label, comps, False)  # False: direct children only
+            children = []
+            for i in range(1, comps.Length() + 1):
+                idx = self.add_label(comps.Value(i), color)
+                if idx is not None:
+                    children.append(idx)
+            return self._new_node(instance_name or name, matrix, children)
+        shape = XCAFDoc_ShapeTool.GetShape_s(label)
+        if shape.IsNull():
+            return None
+        # The prototype lives in its own frame; any location on the shape goes to the node.
+        if not shape.Location().IsIdentity():
+            matrix = matrix @ _location_matrix(shape.Location())
+            shape = shape.Located(TopLoc_Location())
+        key = (_label_key(label), None if color is None else tuple(np.round(color, 6)))
+        if key not in self._proto_index:
+            faces, face_colors = _faces_and_colors(shape, [label])
+            self.prototypes.append(CadPrototype(name, shape, faces, face_colors, color))
+            self._proto_index[key] = len(self.prototypes) - 1
+        return self._new_node(instance_name or name, matrix, (), self._proto_index[key])
+
+    def add_merged(self, labels) -> None:
+        """All free shapes as one prototype (IGES files of loose patches)."""
+        compound = TopoDS_Compound()
+        builder = BRep_Builder()
+        builder.MakeCompound(compound)
+        colors = []
+        for label in labels:
+            shape = XCAFDoc_ShapeTool.GetShape_s(label)
+            if not shape.IsNull():
+                builder.Add(compound, shape)
+                colors.append(_label_color(label))
+        faces, face_colors = _faces_and_colors(compound, labels)
+        known = [c for c in colors if c is not None]
+        color = known[0] if known and all(np.allclose(c, known[0]) for c in known) else None
+        self.prototypes.append(CadPrototype(self.stem, compound, faces, face_colors, color))
+        self.roots.append(self._new_node(self.stem, np.eye(4), (), 0))
+
+
+def _faces_and_colors(shape: TopoDS_Shape, labels) -> tuple[tuple, np.ndarray]:
+    """The shape's unique faces in explorer order, and a colour per face from the colour
+    of any labelled sub-shape (face, shell, solid) or free shape that contains it."""
+    fmap = TopTools_IndexedMapOfShape()
+    TopExp.MapShapes_s(shape, TopAbs_FACE, fmap)
+    faces = tuple(TopoDS.Face_s(fmap.FindKey(i)) for i in range(1, fmap.Extent() + 1))
+    colors = np.full((len(faces), 4), np.nan, dtype=np.float32)
+    coloured = []
+    for label in labels:
+        subs = TDF_LabelSequence()
+        XCAFDoc_ShapeTool.GetSubShapes_s(label, subs)
+        coloured.extend(subs.Value(i) for i in range(1, subs.Length() + 1))
+        if len(labels) > 1:  # merged free shapes: each free label's colour is per face
+            coloured.append(label)
+    # Larger sub-shapes first, so that a face's own colour overrides its solid's.
+    entries = []
+    for sub in coloured:
+        col = _label_color(sub)
+        if col is None:
+            continue
+        sub_shape = XCAFDoc_ShapeTool.GetShape_s(sub)
+        sub_faces = TopTools_IndexedMapOfShape()
+        TopExp.MapShapes_s(sub_shape, TopAbs_FACE, sub_faces)
+        entries.append((sub_faces.Extent(), sub_faces, col))
+    for _, sub_faces, col in sorted(entries, key=lambda e: -e[0]):
+        for i in range(1, sub_faces.Extent() + 1):
+            j = fmap.FindIndex(sub_faces.FindKey(i))
+            if j > 0:
+                colors[j - 1] = col
+    return faces, colors

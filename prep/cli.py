@@ -1,0 +1,184 @@
+"""The `prep` command line: `prep batch`, `prep nightly`, `prep --version`.
+
+In:  argv.
+Out: files under the output directory (see `prep.batch`), a summary table on stdout,
+     progress and errors on stderr, and an exit code:
+         0  every file converted
+         1  some files failed (the others are written)
+         2  usage or configuration error (nothing converted)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from . import __version__
+from .errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, ConfigError, PrepError
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse's own exit code is 2 too; keep the message one line
+        self.print_usage(sys.stderr)
+        print(f"prep: error: {message}", file=sys.stderr)
+        raise SystemExit(EXIT_USAGE)
+
+
+def _tessellation_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--tolerance", type=float, metavar="MM", help="chord tolerance, mm (absolute)")
+    p.add_argument("--tolerance-rel", type=float, metavar="R",
+                   help="chord tolerance relative to each part's bounding-box diagonal")
+    p.add_argument("--angle", type=float, metavar="DEG", help="angular deflection, degrees (0, 90]")
+    p.add_argument("--max-edge", type=float, metavar="MM", help="longest triangle edge, mm")
+    p.add_argument("--max-triangles", type=int, metavar="N", help="triangle budget per part")
+    p.add_argument("--no-guarantee", action="store_true",
+                   help="measure the deviation but do not refine faces over the tolerance")
+    p.add_argument("--material", metavar="PRESET", help="give every part this material preset")
+    p.add_argument("--jobs", "-j", type=int, metavar="N", help="worker processes")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="prep", description="CAD (STEP/IGES) to shader-ready glTF.")
+    parser.add_argument("--version", action="version", version=f"prep {__version__}")
+    sub = parser.add_subparsers(dest="command", parser_class=_Parser)
+
+    b = sub.add_parser("batch", help="convert files and directories of CAD parts")
+    b.add_argument("inputs", nargs="+", metavar="INPUT", help="files or directories (searched recursively)")
+    b.add_argument("-o", "--output", required=True, metavar="OUT", help="output directory")
+    b.add_argument("-c", "--config", metavar="CONFIG", help="YAML settings (tessellation, overrides, ...)")
+    _tessellation_flags(b)
+
+    n = sub.add_parser("nightly", help="run a YAML job (inputs, output, profiles)")
+    n.add_argument("config", metavar="CONFIG")
+    n.add_argument("--profile", metavar="NAME", help="tolerance profile from the config")
+    n.add_argument("-o", "--output", metavar="OUT", help="override the config's output directory")
+    _tessellation_flags(n)
+
+    for p in (b, n):
+        p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+        p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    return parser
+
+
+_FLAG_NAMES = {"chord_tolerance_mm": "--tolerance", "chord_tolerance_rel": "--tolerance-rel",
+               "angle_deg": "--angle", "max_edge_length_mm": "--max-edge",
+               "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material"}
+
+
+def _cli_flags(args) -> dict:
+    return {
+        "chord_tolerance_mm": args.tolerance,
+        "chord_tolerance_rel": args.tolerance_rel,
+        "angle_deg": args.angle,
+        "max_edge_length_mm": args.max_edge,
+        "max_triangles": args.max_triangles,
+        "guarantee": False if args.no_guarantee else None,
+        "material": args.material,
+        "jobs": args.jobs,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command is None:
+        build_parser().print_help(sys.stderr)
+        return EXIT_USAGE
+    level = logging.WARNING - 10 * min(args.verbose, 2)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return _run(args)
+    except ConfigError as err:
+        print(f"prep: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except PrepError as err:
+        print(f"prep: error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("prep: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run(args) -> int:
+    from .cad import find_cad_files
+    from .config import Settings, apply_cli, expand_inputs, load_job, load_settings
+
+    if args.command == "batch":
+        settings = load_settings(args.config) if args.config else Settings()
+        inputs, out_dir = args.inputs, Path(args.output)
+    else:
+        job = load_job(args.config, profile=args.profile)
+        settings = job.settings
+        inputs, out_dir = list(job.inputs), Path(args.output or job.output)
+    try:
+        settings = apply_cli(settings, **_cli_flags(args))
+    except ConfigError as err:
+        # apply_cli names flags after the Settings fields; say the flag the user typed.
+        msg = str(err)
+        for field, flag in _FLAG_NAMES.items():
+            msg = msg.replace(f"--{field.replace('_', '-')}:", f"{flag}:")
+        raise ConfigError(msg) from None
+    missing = [i for i in inputs if not Path(i).exists()]
+    if missing:
+        raise ConfigError(f"input not found: {missing[0]}")
+    files = find_cad_files(expand_inputs(inputs))
+    if not files:
+        raise ConfigError(f"no .stp/.step/.igs/.iges files found in {', '.join(map(str, inputs))}")
+    return _convert(files, out_dir, settings, quiet=args.quiet)
+
+
+def _convert(files, out_dir: Path, settings, *, quiet: bool) -> int:
+    from .batch import run_batch
+
+    bar = None
+    if not quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=len(files), unit="file", file=sys.stderr, dynamic_ncols=True,
+                   disable=None)  # None: no bar when stderr is not a terminal
+
+    def progress(entry):
+        if bar is not None:
+            bar.set_postfix_str(Path(entry["source"]).name[:40])
+            bar.update(1)
+        if entry["status"] != "ok":
+            msg = f"prep: failed: {entry['error']}"
+            if bar is not None:
+                bar.write(msg, file=sys.stderr)
+            else:
+                print(msg, file=sys.stderr)
+
+    report = run_batch(files, out_dir, settings, jobs=settings.jobs, progress=progress)
+    if bar is not None:
+        bar.close()
+    if not quiet:
+        print(summary_table(report))
+    return EXIT_OK if report["totals"]["failed"] == 0 else EXIT_PART_FAILED
+
+
+def summary_table(report: dict) -> str:
+    rows = [("file", "status", "triangles", "max dev mm", "p99 mm", "open edges", "seconds")]
+    for p in report["parts"]:
+        ok = p["status"] == "ok"
+        rows.append((
+            Path(p["source"]).name,
+            p.get("guarantee", "ok") if ok else "FAILED",
+            f"{p['triangles']:,}" if ok else "-",
+            f"{p['max_deviation_mm']:.4f}" if ok else "-",
+            f"{p['p99_deviation_mm']:.4f}" if ok else "-",
+            str(p["open_edges"]) if ok else "-",
+            f"{p['seconds']:.1f}" if p.get("seconds") is not None else "-",
+        ))
+    t = report["totals"]
+    rows.append(("total", f"{t['ok']} ok, {t['failed']} failed", f"{t['triangles']:,}", "", "", "",
+                 f"{t['seconds']:.1f}"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
+             for r in rows]
+    lines.insert(1, "-" * len(lines[0]))
+    lines.insert(len(lines) - 1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

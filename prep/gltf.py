@@ -1,0 +1,428 @@
+"""Write a `Scene` as one binary glTF 2.0 file (.glb) for real-time viewers.
+
+In:  a `prep.part.Scene`: millimetres, 4x4 column-vector node matrices, linear RGBA colours.
+Out: one .glb file, written atomically and byte-for-byte reproducibly, and a dict of its
+     byte counts {"POSITION", "NORMAL", "indices", "json", "total"} (accessor data without
+     alignment padding; the padded JSON chunk; the file size).
+Units: metres in the file, as glTF requires. Vertex positions are float32 relative to each
+part's own origin (its bounding-box centre rounded to whole millimetres), and that offset is
+folded into the translation of every node that places the part.
+
+Layout of the file:
+  * nodes: the `scene.nodes` tree in depth-first preorder from `scene.roots`, with the node
+    names. A node reached twice (a sub-assembly shared by two parents) is written twice,
+    because glTF nodes have at most one parent. A node that has both a part and children
+    gets an extra child node, named after the part, that carries the mesh, so the part
+    origin offset does not leak into the children.
+  * transforms as translation / rotation (unit quaternion, x y z w) / scale. Every 4x4 that
+    glTF can store at all is such a product (glTF requires `matrix` to be decomposable to
+    TRS), so `matrix` is never written; sheared, projective or singular transforms raise
+    `PrepError`.
+  * one mesh per referenced `Part` (name = part name), shared by every node placing it; one
+    primitive per distinct colour in the part, in order of first appearance; one material per
+    distinct colour across the file, named by its sRGB hex (#rrggbb, #rrggbbaa when
+    translucent).
+  * per primitive: POSITION and NORMAL (float32) of just the vertices it uses, indices uint16
+    when they fit, else uint32; each in its own 4-byte aligned buffer view of the one buffer.
+  * `asset.extras` = `scene.extras` updated by the `extras` argument (provenance and
+    settings belong to the asset, not to a scene a viewer may rename); omitted when empty.
+  * no extensions.
+
+The writer is hand-rolled on numpy + json + struct rather than trimesh's exporter, which
+controls neither instancing, per-part origins, uint16 indices nor byte-identical output.
+The document and the binary buffer are built in memory first (`_build`), so adding a
+.gltf + .bin writer later only means another `_write_*` on top of the same pair.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import struct
+from pathlib import Path
+
+import numpy as np
+
+from prep import __version__
+from prep.atomic import write_atomically
+from prep.errors import PrepError
+from prep.part import Part, Scene
+
+MM_TO_M = 1e-3
+NEUTRAL_GREY = (0.8, 0.8, 0.8, 1.0)
+UINT16_MAX_VERTICES = 65535  # index 65535 itself is the primitive-restart value, forbidden
+
+_FLOAT, _UNSIGNED_SHORT, _UNSIGNED_INT = 5126, 5123, 5125
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_GLB_MAGIC, _GLB_VERSION = 0x46546C67, 2  # b"glTF"
+_CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
+_GLB_MAX_BYTES = 2**32 - 1  # the header stores the length as uint32
+
+# CAD files often carry direction cosines with 6-15 digits; such rotations are snapped to
+# the nearest exact one. Anything further from orthonormal is a genuine shear.
+_ORTHONORMAL_TOL = 1e-5
+
+
+def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = None) -> dict:
+    """Write `scene` to `path` as GLB; return byte counts (see the module docstring).
+
+    `extras` (JSON-serialisable) is merged over `scene.extras` into `asset.extras`.
+    Raises `PrepError` for output that can't be written and transforms glTF can't hold.
+    The file either appears complete or not at all; an existing file is replaced only on
+    success.
+    """
+    doc, chunks, counts = _build(scene, extras)
+    json_bytes = _json_bytes(doc)
+    json_bytes += b" " * (-len(json_bytes) % 4)  # the spec pads the JSON chunk with spaces
+    bin_length = sum(len(c) for c in chunks)
+    total = 12 + 8 + len(json_bytes) + (8 + bin_length if bin_length else 0)
+    if total > _GLB_MAX_BYTES:
+        raise PrepError(f"the GLB would be {total / 2**30:.1f} GiB, over the 4 GiB GLB limit; "
+                        "coarsen the tessellation or split the assembly", path=os.fspath(path))
+    parts = [struct.pack("<III", _GLB_MAGIC, _GLB_VERSION, total),
+             struct.pack("<II", len(json_bytes), _CHUNK_JSON), json_bytes]
+    if bin_length:
+        parts.append(struct.pack("<II", bin_length, _CHUNK_BIN))
+        parts.extend(chunks)
+    write_atomically(Path(path), parts, what="glTF")
+    return dict(counts, json=len(json_bytes), total=total)
+
+
+# --------------------------------------------------------------------------- document
+
+
+class _Builder:
+    """Accumulates the glTF arrays and the binary buffer; every object it makes is used."""
+
+    def __init__(self) -> None:
+        self.accessors: list[dict] = []
+        self.buffer_views: list[dict] = []
+        self.materials: list[dict] = []
+        self.meshes: list[dict] = []
+        self.nodes: list[dict] = []
+        self.chunks: list[bytes] = []
+        self.length = 0
+        self.counts = {"POSITION": 0, "NORMAL": 0, "indices": 0}
+        self._material_index: dict[tuple[float, ...], int] = {}
+        self._material_names: set[str] = set()
+        self._mesh_of_part: dict[int, tuple[int | None, np.ndarray]] = {}
+
+    def add_view(self, data: np.ndarray, target: int, kind: str) -> int:
+        raw = data.tobytes()
+        view = {"buffer": 0, "byteLength": len(raw), "target": target}
+        if self.length:
+            view["byteOffset"] = self.length
+        self.buffer_views.append(view)
+        self.chunks.append(raw)
+        pad = -len(raw) % 4  # keeps every view, hence every accessor, 4-byte aligned
+        if pad:
+            self.chunks.append(bytes(pad))
+        self.length += len(raw) + pad
+        self.counts[kind] += len(raw)
+        return len(self.buffer_views) - 1
+
+    def add_accessor(self, data: np.ndarray, target: int, kind: str, **fields) -> int:
+        component = {np.dtype("<f4"): _FLOAT, np.dtype("<u2"): _UNSIGNED_SHORT,
+                     np.dtype("<u4"): _UNSIGNED_INT}[data.dtype]
+        accessor = {"bufferView": self.add_view(data, target, kind), "componentType": component,
+                    "count": len(data), "type": "VEC3" if data.ndim == 2 else "SCALAR", **fields}
+        self.accessors.append(accessor)
+        return len(self.accessors) - 1
+
+    def material(self, rgba: tuple[float, float, float, float]) -> int:
+        index = self._material_index.get(rgba)
+        if index is None:
+            name = base = _hex_name(rgba)
+            k = 1
+            while name in self._material_names:  # colours closer than 1/255 share a hex
+                k += 1
+                name = f"{base}-{k}"
+            self._material_names.add(name)
+            self.materials.append(_material(rgba, name))
+            index = self._material_index[rgba] = len(self.materials) - 1
+        return index
+
+    def mesh(self, scene: Scene, part_index: int) -> tuple[int | None, np.ndarray]:
+        """(mesh index or None when the part has no triangles left, part origin in mm)."""
+        if part_index not in self._mesh_of_part:
+            assert 0 <= part_index < len(scene.parts), f"node references part {part_index}"
+            self._mesh_of_part[part_index] = _add_mesh(self, scene.parts[part_index])
+        return self._mesh_of_part[part_index]
+
+
+def _build(scene: Scene, extras: dict | None) -> tuple[dict, list[bytes], dict]:
+    """The glTF JSON document (buffer without uri), the binary chunks, the byte counts."""
+    b = _Builder()
+    roots = [_add_node_tree(b, scene, r) for r in scene.roots]
+
+    asset: dict = {"generator": f"prep {__version__}", "version": "2.0"}
+    merged = {**scene.extras, **(extras or {})}
+    if merged:
+        try:
+            json.dumps(merged, allow_nan=False)
+        except (TypeError, ValueError) as e:
+            raise PrepError(f"extras for the glTF asset are not JSON-serialisable: {e}") from None
+        asset["extras"] = merged
+
+    doc: dict = {"asset": asset, "scene": 0, "scenes": [{"nodes": roots} if roots else {}]}
+    for key, values in (("nodes", b.nodes), ("meshes", b.meshes), ("materials", b.materials),
+                        ("accessors", b.accessors), ("bufferViews", b.buffer_views)):
+        if values:
+            doc[key] = values
+    if b.length:
+        doc["buffers"] = [{"byteLength": b.length}]
+    return doc, b.chunks, b.counts
+
+
+def _json_bytes(doc: dict) -> bytes:
+    text = json.dumps(doc, ensure_ascii=False, sort_keys=True, separators=(",", ":"),
+                      allow_nan=False)
+    # Lone surrogates (names decoded with surrogateescape) are not valid UTF-8.
+    return text.encode("utf-8", errors="replace")
+
+
+def _add_node_tree(b: _Builder, scene: Scene, root: int) -> int:
+    """Emit the subtree under scene node `root` in preorder; return its glTF index."""
+    # Iterative, so deep assemblies can't hit Python's recursion limit.
+    out_root = -1
+    stack: list[tuple[int, int | None, tuple[int, ...]]] = [(root, None, ())]
+    while stack:
+        i, parent, ancestors = stack.pop()
+        assert 0 <= i < len(scene.nodes), f"node index {i} out of range"
+        assert i not in ancestors, f"node {i} is its own ancestor"
+        node = scene.nodes[i]
+        matrix = np.asarray(node.matrix, dtype=np.float64)
+        assert matrix.shape == (4, 4), matrix.shape
+        what = f"node {i} ({node.name!r})" if node.name else f"node {i}"
+        out: dict = {}
+        if node.name:
+            out["name"] = node.name
+        mesh, origin = (None, None) if node.part is None else b.mesh(scene, node.part)
+        if mesh is not None and not node.children:
+            out["mesh"] = mesh
+            matrix = _times_translation(matrix, origin)
+        out.update(_trs(matrix, what))
+        index = len(b.nodes)
+        b.nodes.append(out)
+        if mesh is not None and node.children:
+            carrier: dict = {"mesh": mesh}
+            if scene.parts[node.part].name:
+                carrier["name"] = scene.parts[node.part].name
+            carrier.update(_trs(_times_translation(np.eye(4), origin), what))
+            out["children"] = [len(b.nodes)]
+            b.nodes.append(carrier)
+        if parent is None:
+            out_root = index
+        else:
+            b.nodes[parent].setdefault("children", []).append(index)
+        for child in reversed(node.children):
+            stack.append((child, index, ancestors + (i,)))
+    return out_root
+
+
+def _times_translation(matrix: np.ndarray, offset_mm: np.ndarray) -> np.ndarray:
+    """matrix @ T(offset), written out so the result doesn't depend on the BLAS build."""
+    out = matrix.copy()
+    out[:, 3] = (matrix[:, 0] * offset_mm[0] + matrix[:, 1] * offset_mm[1]
+                 + matrix[:, 2] * offset_mm[2] + matrix[:, 3])
+    return out
+
+
+def _trs(matrix_mm: np.ndarray, what: str) -> dict:
+    """glTF translation (m) / rotation / scale of a 4x4 mm matrix; defaults are left out."""
+    m = matrix_mm
+    if not np.isfinite(m).all():
+        raise PrepError(f"{what} has a non-finite transform")
+    if not (m[3, :3] == 0).all() or m[3, 3] != 1:
+        raise PrepError(f"{what} has a projective transform (last row {m[3].tolist()}), "
+                        "which glTF cannot store")
+    a = m[:3, :3]
+    scale = np.sqrt((a * a).sum(axis=0))  # column norms: a = R @ diag(scale)
+    if not (scale > 1e-12).all():
+        raise PrepError(f"{what} has a singular transform (scale {scale.tolist()})")
+    r = a / scale
+    det = (r[0, 0] * (r[1, 1] * r[2, 2] - r[1, 2] * r[2, 1])
+           - r[0, 1] * (r[1, 0] * r[2, 2] - r[1, 2] * r[2, 0])
+           + r[0, 2] * (r[1, 0] * r[2, 1] - r[1, 1] * r[2, 0]))
+    if det < 0:
+        # A mirror: move it into the scale of the axis whose flip keeps the rotation closest
+        # to identity, so diag(1, -1, 1) becomes scale (1, -1, 1) rather than a half turn.
+        k = int(np.argmin(np.diag(r)))
+        r[:, k] = -r[:, k]
+        scale[k] = -scale[k]
+    off = np.abs(r.T @ r - np.eye(3)).max()
+    if off > _ORTHONORMAL_TOL:
+        raise PrepError(f"{what} has a sheared transform (off orthonormal by {off:.2g}), "
+                        "which glTF cannot store")
+    out: dict = {}
+    t = m[:3, 3] * MM_TO_M
+    if (t != 0).any():
+        out["translation"] = [float(v) + 0.0 for v in t]  # + 0.0 turns -0.0 into 0.0
+    q = _quaternion_xyzw(r)
+    if np.abs(q - (0.0, 0.0, 0.0, 1.0)).max() > 1e-15:
+        out["rotation"] = [float(v) + 0.0 for v in q]
+    scale = np.where(np.abs(np.abs(scale) - 1) < 1e-12, np.sign(scale), scale)
+    if (scale != 1).any():
+        out["scale"] = [float(v) for v in scale]
+    return out
+
+
+def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w, w >= 0) of a (nearly) orthonormal, det +1 matrix.
+
+    Shepperd's method: divide by the largest of the four candidates for stability. Being
+    elementwise arithmetic, the result is the same bits on every platform.
+    """
+    trace = r[0, 0] + r[1, 1] + r[2, 2]
+    if trace > 0:
+        s = 2.0 * math.sqrt(trace + 1.0)
+        q = [(r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s, 0.25 * s]
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = [0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s, (r[2, 1] - r[1, 2]) / s]
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = [(r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s, (r[0, 2] - r[2, 0]) / s]
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = [(r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s, (r[1, 0] - r[0, 1]) / s]
+    q = np.array(q, dtype=np.float64)
+    q /= math.sqrt(float((q * q).sum()))  # also snaps a slightly non-orthonormal r
+    return -q if q[3] < 0 else q
+
+
+# --------------------------------------------------------------------------- meshes
+
+
+def _add_mesh(b: _Builder, part: Part) -> tuple[int | None, np.ndarray]:
+    tris = np.asarray(part.triangles, dtype=np.int64)
+    tri_face = np.asarray(part.triangle_face)
+    n_vertices = len(part.positions)
+    if len(tris):
+        assert tris.min() >= 0 and tris.max() < n_vertices, f"part {part.name!r}: bad index"
+        assert tri_face.min() >= 0 and tri_face.max() < part.n_faces, \
+            f"part {part.name!r}: bad triangle_face"
+    # Degenerate index triples render nothing and make the validator note them.
+    keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
+    tris, tri_face = tris[keep], tri_face[keep]
+    if not len(tris):
+        return None, np.zeros(3)  # a mesh needs >= 1 primitive; the node just stays empty
+
+    positions = np.asarray(part.positions, dtype=np.float64)
+    # Boolean masks instead of np.unique: O(n) rather than a sort, which dominated on
+    # million-triangle parts.
+    in_use = np.zeros(n_vertices, dtype=bool)
+    in_use[tris.reshape(-1)] = True
+    used_all = positions[in_use]
+    if not np.isfinite(used_all).all():
+        raise PrepError(f"part {part.name!r} has non-finite vertex positions")
+    lo, hi = used_all.min(axis=0), used_all.max(axis=0)
+    # Rounded so that the origin, hence the float32 data, doesn't wobble with the last bits.
+    origin = np.round((lo + hi) / 2) + 0.0
+
+    # Colours are resolved and made unique per B-rep face (few) rather than per triangle.
+    keys, face_group = np.unique(_face_colors(part), axis=0, return_inverse=True)
+    group = face_group.reshape(-1)[tri_face]
+    present, first = np.unique(group, return_index=True)
+    appearance = present[np.argsort(first, kind="stable")]  # primitives in order of first use
+    rank = np.zeros(len(keys), dtype=np.uint16 if len(keys) <= 65535 else np.int64)
+    rank[appearance] = np.arange(len(appearance))
+    by_rank = rank[group]
+    order = np.argsort(by_rank, kind="stable")  # radix sort on uint16; keeps triangle order
+    bounds = np.searchsorted(by_rank[order], np.arange(len(appearance) + 1))
+    remap = np.empty(n_vertices, dtype=np.int64)
+    primitives = []
+    for r, g in enumerate(appearance):
+        sub = tris[order[bounds[r]:bounds[r + 1]]]
+        in_use[:] = False
+        in_use[sub.reshape(-1)] = True
+        used = np.flatnonzero(in_use)
+        remap[used] = np.arange(len(used))
+        local = remap[sub]
+        p_mm = positions[used]
+        pos = ((p_mm - origin) * MM_TO_M).astype("<f4")
+        nrm = _unit_normals(np.asarray(part.normals)[used], p_mm, local)
+        idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
+        rgba = tuple(_f32_float(v) for v in keys[g])
+        primitives.append({
+            "attributes": {
+                "POSITION": b.add_accessor(pos, _ARRAY_BUFFER, "POSITION",
+                                           min=[float(v) for v in pos.min(axis=0)],
+                                           max=[float(v) for v in pos.max(axis=0)]),
+                "NORMAL": b.add_accessor(nrm, _ARRAY_BUFFER, "NORMAL"),
+            },
+            "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices"),
+            "material": b.material(rgba),
+        })
+    mesh: dict = {"primitives": primitives}
+    if part.name:
+        mesh["name"] = part.name
+    b.meshes.append(mesh)
+    return len(b.meshes) - 1, origin
+
+
+def _face_colors(part: Part) -> np.ndarray:
+    """(n_faces, 4) float32 RGBA per face: its own colour, else the part's, else grey."""
+    fallback = np.array(NEUTRAL_GREY, dtype=np.float32)
+    if part.color is not None:
+        c = np.asarray(part.color, dtype=np.float32).reshape(4)
+        if np.isfinite(c).all():
+            fallback = c
+    colors = np.array(part.face_colors, dtype=np.float32)
+    colors[~np.isfinite(colors).all(axis=1)] = fallback
+    # glTF bounds the factor to [0, 1]; + 0 makes -0.0 and 0.0 one colour.
+    return np.clip(colors, 0, 1) + np.float32(0)
+
+
+def _unit_normals(normals: np.ndarray, p_mm: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """float32 unit normals; zero / non-finite ones become the geometric normal."""
+    n = np.asarray(normals, dtype=np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        length = np.sqrt((n * n).sum(axis=1))
+    bad = ~(np.isfinite(length) & (length > 1e-12))
+    if bad.any():
+        # Area-weighted sum of the normals of this primitive's triangles at each vertex.
+        a, b, c = p_mm[local[:, 0]], p_mm[local[:, 1]], p_mm[local[:, 2]]
+        face_normal = np.cross(b - a, c - a)
+        corners = local.reshape(-1)
+        acc = np.stack([np.bincount(corners, np.repeat(face_normal[:, c], 3), len(n))
+                        for c in range(3)], axis=1)
+        n = n.copy()
+        n[bad] = acc[bad]
+        length = np.sqrt((n * n).sum(axis=1))
+        still = bad & ~(length > 1e-300)  # only zero-area triangles around it: any unit will do
+        n[still] = (0.0, 0.0, 1.0)
+        length[still] = 1.0
+    return (n / length[:, None]).astype("<f4")
+
+
+def _f32_float(v: np.float32) -> float:
+    """The shortest decimal that reads back as this float32, as a Python float."""
+    return float(str(np.float32(v)))
+
+
+def _hex_name(rgba: tuple[float, float, float, float]) -> str:
+    def srgb8(c: float) -> int:
+        s = 12.92 * c if c <= 0.0031308 else 1.055 * c ** (1 / 2.4) - 0.055
+        return int(round(255 * min(max(s, 0.0), 1.0)))
+
+    name = "#" + "".join(f"{srgb8(c):02x}" for c in rgba[:3])
+    return name + f"{int(round(255 * rgba[3])):02x}" if rgba[3] < 1 else name
+
+
+def _material(rgba: tuple[float, float, float, float], name: str) -> dict:
+    """The one place materials are made (clearcoat etc. extensions will hook in here)."""
+    material: dict = {
+        "name": name,
+        "pbrMetallicRoughness": {"baseColorFactor": list(rgba), "metallicFactor": 0.0,
+                                 "roughnessFactor": 0.5},
+    }
+    if rgba[3] < 1:
+        material["alphaMode"] = "BLEND"
+    return material
+
+
+# --------------------------------------------------------------------------- files
+
+

@@ -1,0 +1,107 @@
+"""The data passed between stages: one frozen `Part` per meshed prototype, and a `Scene`.
+
+In:  nothing (definitions only).
+Out: `Part` (triangles grouped by B-rep face, per-vertex exact-surface data) and `Scene`
+     (the CAD assembly tree whose leaves reference parts by index, so instances share one
+     prototype mesh).
+Units: millimetres and the part's own frame everywhere; glTF conversion to metres happens
+only in `prep.gltf`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class Part:
+    """A meshed prototype shape. Vertices are not shared between B-rep faces (welding is a
+    later stage), so every per-face quantity stays exact.
+
+    Attributes:
+        name: the prototype's name (UTF-8), from the CAD file or derived from the file name.
+        positions: (n, 3) float64, mm, part frame.
+        normals: (n, 3) float32, unit, from the exact surface, pointing out of the material
+            (face orientation applied).
+        surface_uv: (n, 2) float64, the (u, v) parameters of each vertex on its own face's
+            surface (surface units: mm for planes, radians for angles, ...).
+        vertex_face: (n,) int32, B-rep face index of each vertex, 0 <= i < n_faces.
+        triangles: (m, 3) int64, indices into positions, counter-clockwise seen from outside.
+        triangle_face: (m,) int32, B-rep face index of each triangle.
+        face_colors: (n_faces, 4) float32, linear RGBA of each face; rows of NaN where a face
+            has no colour of its own (it then takes `color`).
+        color: (4,) float32 linear RGBA of the part, or None where the CAD file gives none.
+    """
+
+    name: str
+    positions: np.ndarray
+    normals: np.ndarray
+    surface_uv: np.ndarray
+    vertex_face: np.ndarray
+    triangles: np.ndarray
+    triangle_face: np.ndarray
+    face_colors: np.ndarray
+    color: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        n = len(self.positions)
+        assert self.positions.shape == (n, 3), self.positions.shape
+        assert self.normals.shape == (n, 3)
+        assert self.surface_uv.shape == (n, 2)
+        assert self.vertex_face.shape == (n,)
+        assert self.triangles.ndim == 2 and self.triangles.shape[1] == 3
+        assert self.triangle_face.shape == (len(self.triangles),)
+        assert self.face_colors.ndim == 2 and self.face_colors.shape[1] == 4
+        for arr in (self.positions, self.normals, self.surface_uv, self.vertex_face,
+                    self.triangles, self.triangle_face, self.face_colors):
+            arr.flags.writeable = False  # frozen means the arrays too
+
+    @property
+    def n_faces(self) -> int:
+        return len(self.face_colors)
+
+    @property
+    def n_triangles(self) -> int:
+        return len(self.triangles)
+
+
+@dataclass(frozen=True)
+class Node:
+    """One node of the assembly tree.
+
+    Attributes:
+        name: instance name (UTF-8); may be empty.
+        matrix: (4, 4) float64, mm, this node's transform relative to its parent
+            (column vectors: p_parent = matrix @ p_local).
+        children: indices into `Scene.nodes`.
+        part: index into `Scene.parts` for a leaf that places a prototype, else None.
+    """
+
+    name: str
+    matrix: np.ndarray
+    children: tuple[int, ...] = ()
+    part: int | None = None
+
+
+@dataclass(frozen=True)
+class Scene:
+    """A converted file: the node tree and the prototype parts it references.
+
+    Attributes:
+        source: path of the CAD file it came from.
+        nodes: all nodes; `roots` indexes the top-level ones.
+        roots: indices into `nodes`.
+        parts: the meshed prototypes; several nodes may reference one part (instancing).
+        unit: the length unit the file was written in ("mm", "inch", "m", ...); the data is
+            already converted to mm.
+        extras: provenance and settings to carry into the output (JSON-serialisable).
+    """
+
+    source: str
+    nodes: tuple[Node, ...]
+    roots: tuple[int, ...]
+    parts: tuple[Part, ...]
+    unit: str = "mm"
+    extras: dict = field(default_factory=dict)

@@ -1,0 +1,740 @@
+"""Tessellate a B-rep prototype by chord error, measure the error achieved, and refine the
+faces that miss it.
+
+In:  a `CadPrototype` (OCCT shape, faces in a fixed order, colours) and `MeshSettings`.
+Out: a `prep.part.Part` (triangles per B-rep face, exact-surface normals and (u, v)) and a
+     `MeshReport` with the measured deviation against the exact surfaces.
+Units: mm for lengths, degrees for angles in settings (OCCT takes radians).
+
+OCCT's deflection is a target, not a guarantee: its mesher checks the chord error at a few
+points only. So every face is measured here (triangle centroids and edge midpoints, where
+the chord error of a flat triangle over a curved surface peaks), and in guarantee mode the
+faces over the tolerance are re-meshed tighter, alone, until they hold or the budget runs
+out. Neighbouring faces are re-meshed after them so they reuse the finer edge polygons:
+shared B-rep edges stay conforming, with no cracks.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from OCP.BRep import BRep_Builder, BRep_Tool
+from OCP.BRepAdaptor import BRepAdaptor_Surface
+from OCP.BRepMesh import BRepMesh_IncrementalMesh
+from OCP.BRepTools import BRepTools
+from OCP.GeomAbs import GeomAbs_SurfaceType as ST
+from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec
+from OCP.IMeshTools import (IMeshTools_MeshAlgoType_Delabella, IMeshTools_MeshAlgoType_Watson,
+                            IMeshTools_Parameters)
+from OCP.ShapeAnalysis import ShapeAnalysis_Surface
+from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_REVERSED
+from OCP.TopExp import TopExp, TopExp_Explorer
+from OCP.TopLoc import TopLoc_Location
+from OCP.TopoDS import TopoDS, TopoDS_Compound
+from OCP.TopTools import TopTools_IndexedDataMapOfShapeListOfShape, TopTools_IndexedMapOfShape
+
+from .cad import CadPrototype
+from .errors import TessellationError
+from .part import Part
+from .subdivide import boundary_edges, split_edges, unique_edges
+
+log = logging.getLogger(__name__)
+
+_ALGOS = {"delabella": IMeshTools_MeshAlgoType_Delabella, "watson": IMeshTools_MeshAlgoType_Watson}
+
+# How the triangle count of a face grows as the chord tolerance shrinks: N ~ d^-e. Doubly
+# curved faces refine in both directions (e = 1), singly curved ones in one (e = 1/2),
+# planes not at all. Used to predict budgets before meshing.
+_GROWTH = {ST.GeomAbs_Plane: 0.0, ST.GeomAbs_Cylinder: 0.5, ST.GeomAbs_Cone: 0.5,
+           ST.GeomAbs_SurfaceOfExtrusion: 0.5}
+
+
+@dataclass(frozen=True)
+class MeshSettings:
+    """What the tessellation stage uses.
+
+    Attributes:
+        chord_tolerance_mm: absolute chord (sag) error allowed, mm, > 0.
+        angle_deg: angular deflection between adjacent segments, degrees, (0, 90].
+        max_edge_length_mm: longest triangle edge allowed, mm, or None for no limit.
+        guarantee: measure and refine faces until each holds the tolerance.
+        max_triangles: the part's triangle budget; refinement stops there, and a request
+            predicted to need more fails before meshing.
+        max_seconds: the part's time budget for refinement rounds.
+        algo: OCCT 2D mesher, "delabella" (default, measured faster) or "watson".
+        max_rounds: refinement rounds at most.
+    """
+
+    chord_tolerance_mm: float
+    angle_deg: float = 20.0
+    max_edge_length_mm: float | None = None
+    guarantee: bool = True
+    max_triangles: int = 5_000_000
+    max_seconds: float = 300.0
+    algo: str = "delabella"
+    max_rounds: int = 8
+
+
+@dataclass(frozen=True)
+class MeshReport:
+    """What meshing one prototype achieved.
+
+    guarantee is one of: "met" (every measured face within its target), "model_tolerance"
+    (met, but some faces only to the file's own edge tolerance, which exceeds the request),
+    "budget_triangles" / "budget_time" / "rounds" (refinement stopped with faces over),
+    "stalled" (the faces still over did not improve when meshed tighter),
+    "off" (guarantee mode disabled; measured only).
+    """
+
+    triangles: int
+    tolerance_mm: float
+    model_tolerance_mm: float
+    max_deviation_mm: float
+    p99_deviation_mm: float
+    guarantee: str
+    faces: int
+    faces_over: int
+    faces_refined: int
+    faces_unmeshed: int
+    faces_unmeasured: int
+    rounds: int
+    estimated_triangles: int
+    seconds_mesh: float
+    seconds_measure: float
+    message: str = ""
+
+
+@dataclass
+class _FaceMesh:
+    positions: np.ndarray  # (k, 3) float64 mm
+    normals: np.ndarray    # (k, 3) float64 unit
+    uv: np.ndarray         # (k, 2) float64
+    tris: np.ndarray       # (t, 3) int64, outward CCW
+    fingerprint: tuple     # of the OCCT triangulation these arrays came from
+    cent_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (t,) mm, centroid samples
+    edges: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), dtype=np.int64))  # (e, 2)
+    edge_err: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (e,) mm, midpoint samples
+
+    @property
+    def deviations(self) -> np.ndarray:
+        return np.concatenate([self.cent_err, self.edge_err])
+
+
+def _params(deflection: float, angle_rad: float, algo: str) -> IMeshTools_Parameters:
+    p = IMeshTools_Parameters()
+    p.Deflection = deflection
+    p.DeflectionInterior = deflection
+    p.Angle = angle_rad
+    p.AngleInterior = angle_rad
+    p.MeshAlgo = _ALGOS[algo]
+    p.Relative = False
+    p.InParallel = True
+    # Tiny parts (0.8 mm at 1 um) need segments far below OCCT's default minimum size.
+    p.MinSize = max(deflection * 0.01, 1e-7)
+    p.ControlSurfaceDeflection = True
+    return p
+
+
+def _compound(faces) -> TopoDS_Compound:
+    comp = TopoDS_Compound()
+    builder = BRep_Builder()
+    builder.MakeCompound(comp)
+    for f in faces:
+        builder.Add(comp, f)
+    return comp
+
+
+def _run_mesher(shape, deflection, angle_rad, algo) -> None:
+    try:
+        mesher = BRepMesh_IncrementalMesh(shape, _params(deflection, angle_rad, algo))
+    except Exception as err:  # Standard_Failure from inside BRepMesh
+        raise TessellationError(f"OCCT mesher failed ({err})") from err
+    if not mesher.IsDone():
+        raise TessellationError("OCCT mesher reported failure (IsDone() is false)")
+
+
+# --------------------------------------------------------------------------- extraction
+
+def _fingerprint(face) -> tuple | None:
+    loc = TopLoc_Location()
+    tri = BRep_Tool.Triangulation_s(face, loc)
+    if tri is None:
+        return None
+    return (tri.NbNodes(), tri.NbTriangles(), tri.Deflection(), tri.Node(1).Coord())
+
+
+def _surface_normals(face, adaptor, uv, positions) -> np.ndarray:
+    """(k, 3) unit normals of the exact surface, natural orientation (Su x Sv); NaN where
+    the surface is singular (sphere poles, cone apexes)."""
+    kind = adaptor.GetType()
+    grad = _analytic_gradient(adaptor, kind, positions)
+    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    if grad is not None:
+        # The analytic gradient points away from the axis/centre; the parametric normal
+        # may point the other way (indirect axis systems): fix the sign at one vertex.
+        for i in range(len(uv)):
+            adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
+            n = np.cross(du.Coord(), dv.Coord())
+            if np.linalg.norm(n) > 1e-12 and np.all(np.isfinite(grad[i])):
+                return grad * math.copysign(1.0, float(np.dot(n, grad[i])))
+        return grad
+    su = np.empty((len(uv), 3))
+    sv = np.empty((len(uv), 3))
+    for i in range(len(uv)):
+        adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
+        su[i] = du.Coord()
+        sv[i] = dv.Coord()
+    return _unit_or_nan(np.cross(su, sv))
+
+
+def _unit_or_nan(v: np.ndarray) -> np.ndarray:
+    length = np.linalg.norm(v, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = v / length
+    u[(length[:, 0] < 1e-12 * max(1.0, float(np.max(length, initial=0.0))))] = np.nan
+    return u
+
+
+def _axis(ax3):
+    return (np.array(ax3.Location().Coord()), np.array(ax3.Direction().Coord()))
+
+
+def _analytic_gradient(adaptor, kind, p: np.ndarray) -> np.ndarray | None:
+    """Unit gradient of the distance to an analytic surface at points p, or None."""
+    if kind == ST.GeomAbs_Plane:
+        _, n = _axis(adaptor.Plane().Position())
+        return np.broadcast_to(n, p.shape).copy()
+    if kind == ST.GeomAbs_Sphere:
+        c, _ = _axis(adaptor.Sphere().Position())
+        return _unit_or_nan(p - c)
+    if kind in (ST.GeomAbs_Cylinder, ST.GeomAbs_Cone, ST.GeomAbs_Torus):
+        surf = {ST.GeomAbs_Cylinder: adaptor.Cylinder, ST.GeomAbs_Cone: adaptor.Cone,
+                ST.GeomAbs_Torus: adaptor.Torus}[kind]()
+        o, a = _axis(surf.Position())
+        q = p - o
+        z = q @ a
+        radial = _unit_or_nan(q - z[:, None] * a)
+        if kind == ST.GeomAbs_Cylinder:
+            return radial
+        rho = np.linalg.norm(q - z[:, None] * a, axis=1)
+        # Faces may lie on the far nappe of a cone or the inner sheet of a spindle torus
+        # (minor radius > major): take, per point, the branch the point lies on.
+        side = _branch(surf, kind, rho, z)[:, None]
+        if kind == ST.GeomAbs_Cone:
+            alpha = surf.SemiAngle()
+            return _unit_or_nan(math.cos(alpha) * side * radial - math.sin(alpha) * a)
+        centre = o + surf.MajorRadius() * side * radial
+        return _unit_or_nan(p - centre)
+    return None
+
+
+def _branch_distances(surf, kind, rho, z):
+    """Distances (2, s) to the two branches (+rho side, -rho side) of a cone or torus."""
+    out = []
+    for s in (1.0, -1.0):
+        if kind == ST.GeomAbs_Cone:
+            alpha = surf.SemiAngle()
+            out.append(np.abs((s * rho - surf.RefRadius()) * math.cos(alpha) - z * math.sin(alpha)))
+        else:
+            out.append(np.abs(np.hypot(s * rho - surf.MajorRadius(), z) - surf.MinorRadius()))
+    return np.array(out)
+
+
+def _branch(surf, kind, rho, z) -> np.ndarray:
+    d = _branch_distances(surf, kind, rho, z)
+    return np.where(d[0] <= d[1], 1.0, -1.0)
+
+
+def _extract_face(face) -> _FaceMesh | None:
+    loc = TopLoc_Location()
+    tri = BRep_Tool.Triangulation_s(face, loc)
+    if tri is None or tri.NbTriangles() == 0:
+        return None
+    n, m = tri.NbNodes(), tri.NbTriangles()
+    local = np.array([tri.Node(i).Coord() for i in range(1, n + 1)], dtype=np.float64)
+    trsf = loc.Transformation()
+    rot = np.array([[trsf.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)])
+    shift = np.array([trsf.Value(i, 4) for i in (1, 2, 3)])
+    positions = local @ rot.T + shift
+    tris = np.array([tri.Triangle(i).Get() for i in range(1, m + 1)], dtype=np.int64) - 1
+    has_surface = BRep_Tool.Surface_s(face) is not None if _has_geometry(face) else False
+    uv = (np.array([tri.UVNode(i).Coord() for i in range(1, n + 1)], dtype=np.float64)
+          if tri.HasUVNodes() else np.zeros((n, 2)))
+    if has_surface and tri.HasUVNodes():
+        normals = _surface_normals(face, BRepAdaptor_Surface(face, True), uv, positions)
+    elif tri.HasNormals():
+        normals = _unit_or_nan(np.array([tri.Normal(i).Coord() for i in range(1, n + 1)]) @ rot.T)
+    else:
+        normals = np.full((n, 3), np.nan)
+    if face.Orientation() == TopAbs_REVERSED:
+        tris = tris[:, [0, 2, 1]]
+        normals = -normals
+    normals = _fill_singular_normals(positions, tris, normals)
+    return _FaceMesh(positions, normals, uv, tris, _fingerprint(face))
+
+
+def _has_geometry(face) -> bool:
+    loc = TopLoc_Location()
+    return BRep_Tool.Surface_s(face, loc) is not None
+
+
+def _fill_singular_normals(positions, tris, normals) -> np.ndarray:
+    """Replace NaN normals (poles, apexes, tessellated-only faces) by the area-weighted
+    mean of the adjacent triangles' normals: at a pole that is the pole's normal."""
+    bad = ~np.all(np.isfinite(normals), axis=1)
+    if not bad.any():
+        return normals
+    tn = np.cross(positions[tris[:, 1]] - positions[tris[:, 0]], positions[tris[:, 2]] - positions[tris[:, 0]])
+    acc = np.zeros_like(positions)
+    for k in range(3):
+        np.add.at(acc, tris[:, k], tn)
+    filled = _unit_or_nan(acc)
+    normals = normals.copy()
+    normals[bad] = filled[bad]
+    still = ~np.all(np.isfinite(normals), axis=1)
+    normals[still] = (0.0, 0.0, 1.0)  # isolated vertex of zero-area triangles only
+    return normals
+
+
+# --------------------------------------------------------------------------- measuring
+
+def distances(face, pts: np.ndarray, uvs: np.ndarray) -> np.ndarray | None:
+    """Distances (s,) float64 mm from points (s, 3) mm to the face's exact surface, given
+    (s, 2) (u, v) guesses near their feet; None for a face without a surface
+    (tessellated-only input)."""
+    if not _has_geometry(face):
+        return None
+    if len(pts) == 0:
+        return np.zeros(0)
+    adaptor = BRepAdaptor_Surface(face, True)
+    d = _analytic_distance(adaptor, adaptor.GetType(), pts)
+    if d is not None:
+        return d
+    # Newton projection from the interpolated (u, v), done inside OCCT; it falls back to
+    # a global search where Newton fails.
+    sas = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face))
+    out = np.empty(len(pts))
+    p3, p2 = gp_Pnt(), gp_Pnt2d()
+    for i in range(len(pts)):
+        p3.SetCoord(*pts[i])
+        p2.SetCoord(*uvs[i])
+        sas.NextValueOfUV(p2, p3, 1e-9)
+        out[i] = sas.Gap()
+    return out
+
+
+def measure(face, fm: _FaceMesh, old: _FaceMesh | None = None, kept: np.ndarray | None = None) -> bool:
+    """Fill fm's centroid and edge-midpoint errors, where the chord error of a flat
+    triangle over a curved surface peaks. With `old` and `kept` (triangles carried over
+    unchanged from `old`, first in fm.tris), samples of unchanged triangles and edges are
+    reused. Returns False for a face without an exact surface."""
+    if not _has_geometry(face):
+        fm.cent_err, fm.edge_err = np.zeros(0), np.zeros(0)
+        return False
+    t = fm.tris
+    edges, _ = unique_edges(t)
+    fm.edges = edges
+    cent_err = np.full(len(t), np.nan)
+    edge_err = np.full(len(edges), np.nan)
+    if old is not None and kept is not None:
+        cent_err[: int(kept.sum())] = old.cent_err[kept]
+        n = max(int(fm.positions.shape[0]), 1)
+        old_keys = old.edges[:, 0] * n + old.edges[:, 1]
+        keys = edges[:, 0] * n + edges[:, 1]
+        if len(old_keys):
+            pos = np.clip(np.searchsorted(old_keys, keys), 0, len(old_keys) - 1)
+            same = old_keys[pos] == keys
+            edge_err[same] = old.edge_err[pos[same]]
+    todo_t = np.isnan(cent_err)
+    todo_e = np.isnan(edge_err)
+    pts = np.concatenate([fm.positions[t[todo_t]].mean(axis=1), fm.positions[edges[todo_e]].mean(axis=1)])
+    uvs = np.concatenate([fm.uv[t[todo_t]].mean(axis=1), fm.uv[edges[todo_e]].mean(axis=1)])
+    d = distances(face, pts, uvs)
+    k = int(todo_t.sum())
+    cent_err[todo_t] = d[:k]
+    edge_err[todo_e] = d[k:]
+    fm.cent_err, fm.edge_err = cent_err, edge_err
+    return True
+
+
+def _evaluate(face, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact points (s, 3) mm and outward unit normals (s, 3) at (u, v) (s, 2)."""
+    adaptor = BRepAdaptor_Surface(face, True)
+    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    pts = np.empty((len(uv), 3))
+    su = np.empty((len(uv), 3))
+    sv = np.empty((len(uv), 3))
+    for i in range(len(uv)):
+        adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
+        pts[i] = pnt.Coord()
+        su[i] = du.Coord()
+        sv[i] = dv.Coord()
+    nor = _unit_or_nan(np.cross(su, sv))
+    if face.Orientation() == TopAbs_REVERSED:
+        nor = -nor
+    return pts, nor
+
+
+def _split(face, fm: _FaceMesh, marked: np.ndarray, boundary: np.ndarray) -> np.ndarray:
+    """Split fm's marked edges in place: interior edges at the exact surface point of the
+    (u, v) midpoint, boundary edges at the chord midpoint, which leaves the B-rep edge
+    polyline, shared with the neighbouring face, exactly as it was. Returns `kept`."""
+    edges, tri_edge = unique_edges(fm.tris)
+    n0 = len(fm.positions)
+    new_tris, split, kept = split_edges(fm.tris, tri_edge, marked, n0)
+    uv_mid = fm.uv[edges[split]].mean(axis=1)
+    pts = fm.positions[edges[split]].mean(axis=1)
+    nor = fm.normals[edges[split]].sum(axis=1)
+    inner = ~boundary[split]
+    if _has_geometry(face) and inner.any():
+        p_in, n_in = _evaluate(face, uv_mid[inner])
+        pts[inner] = p_in
+        nor[inner] = n_in
+    nor = _unit_or_nan(nor)
+    nor[~np.all(np.isfinite(nor), axis=1)] = fm.normals[edges[split]][:, 0][~np.all(np.isfinite(nor), axis=1)]
+    fm.positions = np.concatenate([fm.positions, pts])
+    fm.normals = np.concatenate([fm.normals, nor])
+    fm.uv = np.concatenate([fm.uv, uv_mid])
+    fm.tris = new_tris
+    return kept
+
+
+def refine_locally(face, fm: _FaceMesh, target: float, max_iter: int = 12) -> bool:
+    """Split the interior edges around samples over `target` until the face holds it.
+    Returns True when it does; False when offending samples remain on the face's boundary
+    (the B-rep edge discretisation itself is too coarse: only OCCT can re-mesh that)."""
+    for _ in range(max_iter):
+        edges, tri_edge = unique_edges(fm.tris)
+        boundary = boundary_edges(tri_edge, len(edges))
+        bad_e = fm.edge_err > target
+        bad_t = fm.cent_err > target
+        if not bad_e.any() and not bad_t.any():
+            return True
+        if (bad_e & boundary).any():
+            return False
+        marked = bad_e.copy()
+        marked[tri_edge[bad_t].ravel()] = True
+        marked &= ~boundary
+        if not marked.any():
+            return False
+        old = _FaceMesh(fm.positions, fm.normals, fm.uv, fm.tris, fm.fingerprint,
+                        fm.cent_err, fm.edges, fm.edge_err)
+        kept = _split(face, fm, marked, boundary)
+        measure(face, fm, old, kept)
+    return not ((fm.edge_err > target).any() or (fm.cent_err > target).any())
+
+
+def split_long_edges(face, fm: _FaceMesh, max_len: float, max_iter: int = 24) -> None:
+    """Split edges longer than max_len (mm) until none is left, then re-measure."""
+    for _ in range(max_iter):
+        edges, tri_edge = unique_edges(fm.tris)
+        length = np.linalg.norm(fm.positions[edges[:, 0]] - fm.positions[edges[:, 1]], axis=1)
+        marked = length > max_len
+        if not marked.any():
+            break
+        old = _FaceMesh(fm.positions, fm.normals, fm.uv, fm.tris, fm.fingerprint,
+                        fm.cent_err, fm.edges, fm.edge_err)
+        kept = _split(face, fm, marked, boundary_edges(tri_edge, len(edges)))
+        if len(old.cent_err) == len(old.tris):
+            measure(face, fm, old, kept)
+
+
+def _analytic_distance(adaptor, kind, p) -> np.ndarray | None:
+    """Exact distance from points p (s, 3) to an analytic surface, vectorised."""
+    if kind == ST.GeomAbs_Plane:
+        o, n = _axis(adaptor.Plane().Position())
+        return np.abs((p - o) @ n)
+    if kind == ST.GeomAbs_Sphere:
+        s = adaptor.Sphere()
+        c, _ = _axis(s.Position())
+        return np.abs(np.linalg.norm(p - c, axis=1) - s.Radius())
+    if kind in (ST.GeomAbs_Cylinder, ST.GeomAbs_Cone, ST.GeomAbs_Torus):
+        surf = {ST.GeomAbs_Cylinder: adaptor.Cylinder, ST.GeomAbs_Cone: adaptor.Cone,
+                ST.GeomAbs_Torus: adaptor.Torus}[kind]()
+        o, a = _axis(surf.Position())
+        q = p - o
+        z = q @ a
+        rho = np.linalg.norm(q - z[:, None] * a, axis=1)
+        if kind == ST.GeomAbs_Cylinder:
+            return np.abs(rho - surf.Radius())
+        return _branch_distances(surf, kind, rho, z).min(axis=0)
+    return None
+
+
+# --------------------------------------------------------------------------- topology
+
+def _face_adjacency(shape, faces) -> list[set[int]]:
+    fmap = TopTools_IndexedMapOfShape()
+    for f in faces:
+        fmap.Add(f)
+    emap = TopTools_IndexedDataMapOfShapeListOfShape()
+    TopExp.MapShapesAndAncestors_s(shape, TopAbs_EDGE, TopAbs_FACE, emap)
+    adj = [set() for _ in faces]
+    for i in range(1, emap.Extent() + 1):
+        idx = {fmap.FindIndex(f) - 1 for f in emap.FindFromIndex(i)}
+        idx.discard(-1)
+        for a in idx:
+            adj[a] |= idx - {a}
+    return adj
+
+
+def _face_tolerance(face) -> float:
+    tol = BRep_Tool.Tolerance_s(face)
+    exp = TopExp_Explorer(face, TopAbs_EDGE)
+    while exp.More():
+        tol = max(tol, BRep_Tool.Tolerance_s(TopoDS.Edge_s(exp.Current())))
+        exp.Next()
+    return tol
+
+
+def _diagonal(faces_meshes) -> float:
+    pts = [fm.positions for fm in faces_meshes if fm is not None]
+    if not pts:
+        return 0.0
+    allp = np.concatenate(pts)
+    return float(np.linalg.norm(allp.max(axis=0) - allp.min(axis=0)))
+
+
+def _growth(face) -> float:
+    if not _has_geometry(face):
+        return 0.0
+    return _GROWTH.get(BRepAdaptor_Surface(face, False).GetType(), 1.0)
+
+
+# --------------------------------------------------------------------------- the stage
+
+def shape_diagonal(shape) -> float:
+    """Bounding-box diagonal of a shape, mm (OCCT's Bnd_Box, which may be a bit loose)."""
+    from OCP.Bnd import Bnd_Box
+    from OCP.BRepBndLib import BRepBndLib
+    box = Bnd_Box()
+    BRepBndLib.Add_s(shape, box, False)  # False: do not use an existing triangulation
+    if box.IsVoid():
+        return 0.0
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    return float(math.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2))
+
+
+def mesh_prototype(proto: CadPrototype, settings: MeshSettings) -> tuple[Part, MeshReport]:
+    """Mesh one prototype to the chord tolerance, measuring and (in guarantee mode)
+    refining per face. Raises TessellationError when the predicted triangle count exceeds
+    the budget or OCCT fails outright."""
+    t_start = time.perf_counter()
+    tol = float(settings.chord_tolerance_mm)
+    angle = math.radians(settings.angle_deg)
+    faces = proto.faces
+    n_faces = len(faces)
+    # Re-meshing must be explicit: BRepMesh keeps whatever triangulation is stored on the
+    # shape and would silently reuse a coarser one. Clean keeps the triangulation of
+    # faces that have no surface (tessellated-only input), which is all they have.
+    BRepTools.Clean_s(proto.shape)
+    growth = np.array([_growth(f) for f in faces])
+    estimate = _check_budget(proto, tol, angle, growth, settings)
+
+    deflection = np.full(n_faces, tol)
+    _run_mesher(proto.shape, tol, angle, settings.algo)
+    t_mesh = time.perf_counter() - t_start
+    meshes: list[_FaceMesh | None] = [_extract_face(f) for f in faces]
+
+    t0 = time.perf_counter()
+    targets = np.array([max(tol, _face_tolerance(f)) for f in faces])
+    measured = np.array([m is not None and measure(f, m) for f, m in zip(faces, meshes)], dtype=bool)
+    t_measure = time.perf_counter() - t0
+
+    def face_err(i: int) -> float:
+        m = meshes[i]
+        return float(m.deviations.max(initial=0.0)) if (m is not None and measured[i]) else 0.0
+
+    status = "off"
+    rounds = 0
+    refined: set[int] = set()
+    stalled: set[int] = set()
+    adjacency = None
+    last_err: dict[int, float] = {}
+    while settings.guarantee:
+        over = [i for i in range(n_faces) if face_err(i) > targets[i]]
+        # Cheap first: split the interior edges around the offending samples, on the
+        # exact surface. Faces whose boundary polygon is too coarse need OCCT.
+        t0 = time.perf_counter()
+        need_occt = []
+        for i in over:
+            refined.add(i)
+            if not refine_locally(faces[i], meshes[i], targets[i]):
+                need_occt.append(i)
+        t_measure += time.perf_counter() - t0
+        # A face whose error did not fall after a tighter mesh cannot be helped by more
+        # triangles (its mesh boundary sits off the surface, say): stop refining it.
+        for i in need_occt:
+            if i in last_err and face_err(i) > 0.9 * last_err[i]:
+                stalled.add(i)
+        need_occt = [i for i in need_occt if i not in stalled]
+        if not need_occt:
+            left = [i for i in range(n_faces) if face_err(i) > targets[i]]
+            status = "met" if not left else "stalled"
+            break
+        total = sum(len(m.tris) for m in meshes if m is not None)
+        if rounds >= settings.max_rounds:
+            status = "rounds"
+            break
+        new_defl = deflection.copy()
+        for i in need_occt:
+            # Chord error scales about linearly with deflection; aim a little under.
+            new_defl[i] *= float(np.clip(0.7 * targets[i] / face_err(i), 0.2, 0.6))
+        grow = sum(len(meshes[i].tris) * ((deflection[i] / new_defl[i]) ** max(growth[i], 0.5) - 1)
+                   for i in need_occt)
+        if total + grow > settings.max_triangles:
+            status = "budget_triangles"
+            break
+        # Predict the round's time from the meshing rate so far.
+        elapsed = time.perf_counter() - t_start
+        if elapsed + (t_mesh / max(total, 1)) * 3 * grow > settings.max_seconds:
+            status = "budget_time"
+            break
+        if adjacency is None:
+            adjacency = _face_adjacency(proto.shape, faces)
+        log.debug("part %s round %d: faces to re-mesh %s, errors %s, new deflections %s", proto.name,
+                  rounds + 1, need_occt, [round(face_err(i), 5) for i in need_occt],
+                  [round(float(new_defl[i]), 6) for i in need_occt])
+        last_err = {i: face_err(i) for i in need_occt}
+        deflection = new_defl
+        rounds += 1
+        t0 = time.perf_counter()
+        redo = _remesh(faces, set(need_occt), adjacency, deflection, angle, settings.algo)
+        t_mesh += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for i in range(n_faces):
+            # BRepMesh may also replace a kept face's triangulation: compare fingerprints.
+            if i in redo or (meshes[i] is not None and _fingerprint(faces[i]) != meshes[i].fingerprint):
+                meshes[i] = _extract_face(faces[i])
+                measured[i] = meshes[i] is not None and measure(faces[i], meshes[i])
+        t_measure += time.perf_counter() - t0
+
+    if settings.max_edge_length_mm:
+        for i, m in enumerate(meshes):
+            if m is not None:
+                split_long_edges(faces[i], m, settings.max_edge_length_mm)
+    errs = np.array([face_err(i) for i in range(n_faces)])
+    over_mask = errs > targets
+    if status == "met" and np.any(errs > tol):
+        status = "model_tolerance"
+    part = _assemble(proto, meshes)
+    devs = [m.deviations for i, m in enumerate(meshes) if m is not None and measured[i]]
+    alld = np.concatenate(devs) if devs else np.zeros(0)
+    message = ""
+    if status in ("budget_triangles", "budget_time", "rounds", "stalled"):
+        message = (f"{int(over_mask.sum())} of {n_faces} faces still over the tolerance when refinement "
+                   f"stopped ({status}); worst {float(errs.max()):.3g} mm")
+    unmeshed = sum(1 for m in meshes if m is None)
+    if unmeshed:
+        message = (message + "; " if message else "") + f"{unmeshed} faces could not be meshed"
+    report = MeshReport(
+        triangles=part.n_triangles,
+        tolerance_mm=tol,
+        model_tolerance_mm=float(targets.max(initial=tol)),
+        max_deviation_mm=float(alld.max()) if len(alld) else 0.0,
+        p99_deviation_mm=float(np.percentile(alld, 99)) if len(alld) else 0.0,
+        guarantee=status,
+        faces=n_faces,
+        faces_over=int(over_mask.sum()),
+        faces_refined=len(refined),
+        faces_unmeshed=unmeshed,
+        faces_unmeasured=int(n_faces - measured.sum() - unmeshed),
+        rounds=rounds,
+        estimated_triangles=estimate,
+        seconds_mesh=t_mesh,
+        seconds_measure=t_measure,
+        message=message,
+    )
+    return part, report
+
+
+def _check_budget(proto, tol, angle, growth, settings) -> int:
+    """Predict the triangle count from a coarse pass before committing to a fine one: a
+    5 m body at 0.01 mm must stop with a message, not exhaust memory. Returns the estimate
+    (0 when the tolerance is coarse enough not to need one)."""
+    diag = shape_diagonal(proto.shape)
+    coarse = diag * 1e-3
+    if not (diag > 0 and tol < coarse):
+        return 0
+    _run_mesher(proto.shape, coarse, angle, settings.algo)
+    counts = np.array([(_fingerprint(f) or (0, 0))[1] for f in proto.faces], dtype=np.float64)
+    BRepTools.Clean_s(proto.shape)
+
+    def predict(d: float) -> float:
+        return float(np.sum(counts * (coarse / d) ** growth))
+
+    estimate = int(predict(tol))
+    if estimate > settings.max_triangles:
+        lo, hi = math.log(tol), math.log(coarse)  # bisection on log d for predict(d) = budget
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if predict(math.exp(mid)) > settings.max_triangles else (lo, mid)
+        raise TessellationError(
+            f"part '{proto.name}': chord tolerance {tol:g} mm needs about {estimate:,} triangles, "
+            f"over the budget of {settings.max_triangles:,} (max_triangles); loosen the tolerance "
+            f"to about {math.exp(hi):.3g} mm or raise the budget")
+    return estimate
+
+
+def _remesh(faces, over: set[int], adjacency, deflection, angle, algo) -> set[int]:
+    """Re-mesh the faces in `over` at their new deflection and their neighbours at theirs,
+    keeping every shared edge conforming. Returns the faces re-meshed.
+
+    BRepMesh reuses an existing edge polygon when it is at least as fine as requested,
+    but only for faces inside the shape it is given. So the faces are meshed level by level,
+    finest first, each call given every face at or below that level: a coarser face then
+    finds the finer polygons of its already-meshed neighbours and takes them.
+    """
+    redo = set(over)
+    for i in over:
+        redo |= adjacency[i]
+    # A kept face next to a re-meshed one must not be coarser than it, or the re-meshed
+    # face would discretise their common edge afresh (a crack): re-mesh it too.
+    changed = True
+    while changed:
+        changed = False
+        for c in list(redo):
+            for g in adjacency[c]:
+                if g not in redo and deflection[g] > deflection[c]:
+                    redo.add(g)
+                    changed = True
+    for i in redo:
+        BRepTools.Clean_s(faces[i])
+    levels = sorted({float(deflection[i]) for i in redo})
+    for level in levels:
+        members = [faces[i] for i in range(len(faces)) if deflection[i] <= level]
+        _run_mesher(_compound(members), level, angle, algo)
+    return redo
+
+
+def _assemble(proto: CadPrototype, meshes: list[_FaceMesh | None]) -> Part:
+    pos, nor, uv, vf, tri, tf = [], [], [], [], [], []
+    offset = 0
+    for i, m in enumerate(meshes):
+        if m is None:
+            continue
+        pos.append(m.positions)
+        nor.append(m.normals)
+        uv.append(m.uv)
+        vf.append(np.full(len(m.positions), i, dtype=np.int32))
+        tri.append(m.tris + offset)
+        tf.append(np.full(len(m.tris), i, dtype=np.int32))
+        offset += len(m.positions)
+    if not pos:
+        raise TessellationError(f"part '{proto.name}': no face could be meshed")
+    return Part(
+        name=proto.name,
+        positions=np.concatenate(pos),
+        normals=np.concatenate(nor).astype(np.float32),
+        surface_uv=np.concatenate(uv),
+        vertex_face=np.concatenate(vf),
+        triangles=np.concatenate(tri),
+        triangle_face=np.concatenate(tf),
+        face_colors=proto.face_colors.copy(),
+        color=None if proto.color is None else np.asarray(proto.color, dtype=np.float32),
+    )
