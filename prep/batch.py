@@ -88,7 +88,7 @@ def convert_file(source: str, output: str, settings) -> dict:
             part_settings = settings.for_part(proto.name)
             diag = shape_diagonal(proto.shape)
             mesh_settings = part_settings.mesh_settings(diag)
-            part, rep = mesh_prototype(proto, mesh_settings)
+            part, rep = mesh_prototype(proto, mesh_settings, diagonal_mm=diag)
             tolerance = rep.tolerance_mm if tolerance is None else min(tolerance, rep.tolerance_mm)
             t_mesh += rep.seconds_mesh
             t_measure += rep.seconds_measure

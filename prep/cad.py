@@ -285,7 +285,7 @@ def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
             idx = builder.add_label(label, parent_color=None)
             if idx is not None:
                 builder.roots.append(idx)
-    if not builder.prototypes or all(len(p.faces) == 0 for p in builder.prototypes):
+    if not builder.prototypes:
         raise CadReadError("file holds no surface geometry (zero faces after transfer)", path)
 
     tol = 0.0
@@ -321,7 +321,7 @@ class _TreeBuilder:
         self.nodes: list[Node] = []
         self.roots: list[int] = []
         self.prototypes: list[CadPrototype] = []
-        self._proto_index: dict[tuple, int] = {}
+        self._proto_index: dict[tuple, int | None] = {}
 
     def _new_node(self, name, matrix, children=(), part=None) -> int:
         self.nodes.append(Node(name, matrix, tuple(children), part))
@@ -365,8 +365,13 @@ class _TreeBuilder:
         key = (_label_key(label), None if color is None else tuple(np.round(color, 6)))
         if key not in self._proto_index:
             faces, face_colors = _faces_and_colors(shape, [label])
-            self.prototypes.append(CadPrototype(name, shape, faces, face_colors, color))
-            self._proto_index[key] = len(self.prototypes) - 1
+            if not faces:
+                # Wires, points, PMI presentation: nothing to render. Keep the node (its
+                # name may matter to the scene) without geometry.
+                self._proto_index[key] = None
+            else:
+                self.prototypes.append(CadPrototype(name, shape, faces, face_colors, color))
+                self._proto_index[key] = len(self.prototypes) - 1
         return self._new_node(instance_name or name, matrix, (), self._proto_index[key])
 
     def add_merged(self, labels) -> None:
@@ -381,6 +386,8 @@ class _TreeBuilder:
                 builder.Add(compound, shape)
                 colors.append(_label_color(label))
         faces, face_colors = _faces_and_colors(compound, labels)
+        if not faces:
+            return
         known = [c for c in colors if c is not None]
         color = known[0] if known and all(np.allclose(c, known[0]) for c in known) else None
         self.prototypes.append(CadPrototype(self.stem, compound, faces, face_colors, color))

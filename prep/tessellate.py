@@ -42,6 +42,7 @@ from .cad import CadPrototype
 from .errors import TessellationError
 from .part import Part
 from .subdivide import boundary_edges, split_edges, unique_edges
+from .weld import merge_coincident
 
 log = logging.getLogger(__name__)
 
@@ -176,13 +177,16 @@ def _surface_normals(face, adaptor, uv, positions) -> np.ndarray:
     pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
     if grad is not None:
         # The analytic gradient points away from the axis/centre; the parametric normal
-        # may point the other way (indirect axis systems): fix the sign at one vertex.
-        for i in range(len(uv)):
+        # may point the other way (indirect axis systems). Take the sign by a vote over
+        # sampled vertices weighted by |Su x Sv|: one vertex is not enough, since at a
+        # pole stored a hair past -pi/2 the parametric normal itself flips.
+        vote = 0.0
+        for i in np.unique(np.linspace(0, len(uv) - 1, min(len(uv), 64)).astype(int)):
+            if not np.all(np.isfinite(grad[i])):
+                continue
             adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
-            n = np.cross(du.Coord(), dv.Coord())
-            if np.linalg.norm(n) > 1e-12 and np.all(np.isfinite(grad[i])):
-                return grad * math.copysign(1.0, float(np.dot(n, grad[i])))
-        return grad
+            vote += float(np.dot(np.cross(du.Coord(), dv.Coord()), grad[i]))
+        return grad if vote >= 0 else -grad
     su = np.empty((len(uv), 3))
     sv = np.empty((len(uv), 3))
     for i in range(len(uv)):
@@ -275,6 +279,14 @@ def _extract_face(face) -> _FaceMesh | None:
         tris = tris[:, [0, 2, 1]]
         normals = -normals
     normals = _fill_singular_normals(positions, tris, normals)
+    # At a pole or apex OCCT joins the two seam-side copies of the singular node in a
+    # triangle of zero area; it carries no surface and only confuses later stages.
+    p = positions[tris]
+    scale = 1e-12 * max(1.0, float(np.abs(positions).max(initial=0.0)))
+    collapsed = ((np.linalg.norm(p[:, 0] - p[:, 1], axis=1) <= scale) | (np.linalg.norm(p[:, 1] - p[:, 2], axis=1) <= scale)
+                 | (np.linalg.norm(p[:, 2] - p[:, 0], axis=1) <= scale))
+    if collapsed.any() and not collapsed.all():
+        tris = tris[~collapsed]
     return _FaceMesh(positions, normals, uv, tris, _fingerprint(face))
 
 
@@ -293,6 +305,13 @@ def _fill_singular_normals(positions, tris, normals) -> np.ndarray:
     acc = np.zeros_like(positions)
     for k in range(3):
         np.add.at(acc, tris[:, k], tn)
+    # OCCT gives an apex or pole one node per seam side (u = 0 and u = 2 pi), each with
+    # part of the fan only: pool coincident singular nodes so they share the whole fan.
+    idx = np.nonzero(bad)[0]
+    labels = merge_coincident(positions[idx], 1e-9 * max(1.0, float(np.abs(positions).max(initial=0.0))))
+    pooled = np.zeros((labels.max(initial=-1) + 1, 3))
+    np.add.at(pooled, labels, acc[idx])
+    acc[idx] = pooled[labels]
     filled = _unit_or_nan(acc)
     normals = normals.copy()
     normals[bad] = filled[bad]
@@ -508,21 +527,43 @@ def _growth(face) -> float:
 
 # --------------------------------------------------------------------------- the stage
 
-def shape_diagonal(shape) -> float:
-    """Bounding-box diagonal of a shape, mm (OCCT's Bnd_Box, which may be a bit loose)."""
+def _box_diagonal(shape, use_triangulation: bool) -> float:
     from OCP.Bnd import Bnd_Box
     from OCP.BRepBndLib import BRepBndLib
     box = Bnd_Box()
-    BRepBndLib.Add_s(shape, box, False)  # False: do not use an existing triangulation
+    BRepBndLib.Add_s(shape, box, use_triangulation)
     if box.IsVoid():
         return 0.0
     x0, y0, z0, x1, y1, z1 = box.Get()
     return float(math.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2))
 
 
-def mesh_prototype(proto: CadPrototype, settings: MeshSettings) -> tuple[Part, MeshReport]:
+def shape_diagonal(shape) -> float:
+    """Bounding-box diagonal of a shape, mm, tight to within 1%.
+
+    OCCT's geometric box can be far too loose (a 0.3 m motor part measured 137 m: surface
+    bounds, not trimmed faces), and the exact one (AddOptimal) takes seconds on tori. So
+    mesh coarsely and box the triangulation, tightening once more if the box shrank a lot.
+    """
+    diag = _box_diagonal(shape, False)
+    for _ in range(3):
+        if diag <= 0:
+            return 0.0
+        BRepTools.Clean_s(shape)
+        _run_mesher(shape, diag * 0.005, 0.5, "delabella")
+        tight = _box_diagonal(shape, True)
+        BRepTools.Clean_s(shape)
+        if tight > 0.5 * diag:
+            return min(tight, diag)
+        diag = tight
+    return diag
+
+
+def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
+                   diagonal_mm: float | None = None) -> tuple[Part, MeshReport]:
     """Mesh one prototype to the chord tolerance, measuring and (in guarantee mode)
-    refining per face. Raises TessellationError when the predicted triangle count exceeds
+    refining per face. `diagonal_mm` is `shape_diagonal(proto.shape)` when the caller
+    has it already. Raises TessellationError when the predicted triangle count exceeds
     the budget or OCCT fails outright."""
     t_start = time.perf_counter()
     tol = float(settings.chord_tolerance_mm)
@@ -534,7 +575,9 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings) -> tuple[Part, M
     # faces that have no surface (tessellated-only input), which is all they have.
     BRepTools.Clean_s(proto.shape)
     growth = np.array([_growth(f) for f in faces])
-    estimate = _check_budget(proto, tol, angle, growth, settings)
+    if diagonal_mm is None:
+        diagonal_mm = shape_diagonal(proto.shape)
+    estimate = _check_budget(proto, tol, diagonal_mm, growth, settings)
 
     deflection = np.full(n_faces, tol)
     _run_mesher(proto.shape, tol, angle, settings.algo)
@@ -653,15 +696,16 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings) -> tuple[Part, M
     return part, report
 
 
-def _check_budget(proto, tol, angle, growth, settings) -> int:
+def _check_budget(proto, tol, diag, growth, settings) -> int:
     """Predict the triangle count from a coarse pass before committing to a fine one: a
     5 m body at 0.01 mm must stop with a message, not exhaust memory. Returns the estimate
     (0 when the tolerance is coarse enough not to need one)."""
-    diag = shape_diagonal(proto.shape)
     coarse = diag * 1e-3
     if not (diag > 0 and tol < coarse):
         return 0
-    _run_mesher(proto.shape, coarse, angle, settings.algo)
+    # A wide angle keeps the coarse pass limited by chord error alone, which is what the
+    # extrapolation to the fine tolerance assumes.
+    _run_mesher(proto.shape, coarse, 1.0, settings.algo)
     counts = np.array([(_fingerprint(f) or (0, 0))[1] for f in proto.faces], dtype=np.float64)
     BRepTools.Clean_s(proto.shape)
 

@@ -1,0 +1,547 @@
+"""End-to-end tests of `prep batch` (prep.cli.main -> prep.batch.run_batch -> GLB + report).
+
+In:  the committed sample_cad/ files (and broken files made in tmp_path), converted by the
+     real pipeline (OCCT, worker processes) through `prep.cli.main` in-process, or through
+     `python -m prep.cli` where the process exit itself is the point.
+Out: assertions on exit codes, the GLB files (read back by the small parser below and
+     checked by the real Khronos glTF-Validator) and report.json (against REPORT_SCHEMA).
+Units: glTF in metres, report.json in mm; tolerances asserted as the report states them.
+
+A coarse tolerance (0.5 mm) keeps these fast: the car body is a 4 m B-spline loft.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import stat
+import struct
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:  # lets `pytest tests/test_batch.py` run from anywhere
+    sys.path.insert(0, str(REPO))
+
+from prep import __version__, validate  # noqa: E402
+from prep.batch import REPORT_SCHEMA  # noqa: E402
+from prep.cli import main  # noqa: E402
+from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, PrepError  # noqa: E402
+
+SAMPLES = REPO / "sample_cad"
+COARSE = "0.5"  # mm
+CORNERS = ("FL", "FR", "RL", "RR")
+SILVER = (0.80, 0.80, 0.82)
+RED = (0.50, 0.02, 0.03)
+TYRE_BLACK = (0.04, 0.04, 0.045)
+GUARANTEES = {"met", "model_tolerance", "budget_triangles", "budget_time", "rounds", "stalled", "off"}
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+@pytest.fixture(scope="session")
+def validator():
+    """`validate_gltf`, installing the pinned validator into .tools once if it is missing."""
+    if shutil.which("node") is None:
+        pytest.skip("node is not on PATH; the Khronos glTF validator needs Node.js")
+    if not validate.validator_available():
+        try:
+            validate.install_validator()
+        except PrepError as e:
+            pytest.fail(f"{e}\nInstall it by hand, from {REPO}: {validate.INSTALL_COMMAND}")
+        problem = validate.validator_problem()
+        if problem:
+            pytest.fail(problem)
+    return validate.validate_gltf
+
+
+def assert_valid(validator, paths) -> None:
+    """Khronos validator: 0 errors and 0 warnings for every file."""
+    paths = [str(p) for p in paths]
+    reports = validator(paths)
+    bad = {}
+    for p in paths:
+        r = reports[p]
+        if r["numErrors"] or r["numWarnings"]:
+            bad[Path(p).name] = [(m.get("code"), m.get("message")) for m in r["messages"]
+                                 if m.get("severity", 0) <= 1][:5]
+    assert not bad, f"validator errors/warnings: {bad}"
+
+
+def read_glb(path) -> tuple[dict, bytes]:
+    """(JSON document, BIN chunk) of a GLB file, checking the container framing."""
+    data = Path(path).read_bytes()
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    assert magic == 0x46546C67 and version == 2 and length == len(data)
+    jlen, jtype = struct.unpack_from("<II", data, 12)
+    assert jtype == 0x4E4F534A
+    doc = json.loads(data[20:20 + jlen].decode("utf-8"))
+    rest = 20 + jlen
+    binary = b""
+    if rest < len(data):
+        blen, btype = struct.unpack_from("<II", data, rest)
+        assert btype == 0x004E4942
+        binary = data[rest + 8: rest + 8 + blen]
+    return doc, binary
+
+
+def _trs_matrix(node: dict) -> np.ndarray:
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    x, y, z, w = node.get("rotation", (0.0, 0.0, 0.0, 1.0))
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    m = np.eye(4)
+    m[:3, :3] = r * np.array(node.get("scale", (1.0, 1.0, 1.0)))
+    m[:3, 3] = node.get("translation", (0.0, 0.0, 0.0))
+    return m
+
+
+def world_nodes(doc: dict):
+    """(node index, world matrix) for every node reachable from the default scene."""
+    nodes = doc.get("nodes", [])
+    stack = [(i, np.eye(4)) for i in doc["scenes"][doc.get("scene", 0)].get("nodes", [])]
+    while stack:
+        i, parent = stack.pop()
+        world = parent @ _trs_matrix(nodes[i])
+        yield i, world
+        stack.extend((c, world) for c in nodes[i].get("children", []))
+
+
+def world_bbox_m(doc: dict) -> tuple[np.ndarray, np.ndarray]:
+    """World-space bounding box (metres) from the POSITION accessors' min/max."""
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i, world in world_nodes(doc):
+        node = doc["nodes"][i]
+        if "mesh" not in node:
+            continue
+        for prim in doc["meshes"][node["mesh"]]["primitives"]:
+            acc = doc["accessors"][prim["attributes"]["POSITION"]]
+            a, b = acc["min"], acc["max"]
+            corners = np.array([[x, y, z] for x in (a[0], b[0]) for y in (a[1], b[1])
+                                for z in (a[2], b[2])])
+            w = corners @ world[:3, :3].T + world[:3, 3]
+            lo, hi = np.minimum(lo, w.min(axis=0)), np.maximum(hi, w.max(axis=0))
+    return lo, hi
+
+
+def mesh_triangles(doc: dict, mesh: int) -> int:
+    return sum(doc["accessors"][p["indices"]]["count"] // 3 for p in doc["meshes"][mesh]["primitives"])
+
+
+def mesh_colors(doc: dict, mesh: int) -> list[tuple[float, ...]]:
+    out = []
+    for p in doc["meshes"][mesh]["primitives"]:
+        mat = doc["materials"][p["material"]]
+        out.append(tuple(mat["pbrMetallicRoughness"]["baseColorFactor"]))
+    return out
+
+
+def schema_keys() -> tuple[set, set, set, set]:
+    """Key names REPORT_SCHEMA documents: (top level, totals, part entry, mesh entry)."""
+    text = REPORT_SCHEMA
+    top_end = text.index('"totals"')
+    top = set(re.findall(r'"(\w+)":', text[:top_end])) | {"totals", "parts"}
+    totals_src = text[top_end: text.index("}", top_end)]
+    totals = set(re.findall(r'"(\w+)":', totals_src)) - {"totals"}
+    parts_start = text.index('"parts"')
+    meshes_at = text.index('"meshes"', parts_start)
+    part = set(re.findall(r'"(\w+)":', text[parts_start:meshes_at])) - {"parts"}
+    part |= {"meshes"}
+    part -= {"POSITION", "NORMAL", "indices", "json", "total", "read", "mesh", "measure", "write"}
+    mesh_src = text[meshes_at: text.index("]", meshes_at)]
+    mesh = set(re.findall(r'"(\w+)"', mesh_src.split("{", 1)[1]))
+    return top, totals, part, mesh
+
+
+def check_report_schema(report: dict) -> None:
+    """Every key REPORT_SCHEMA names is present (ok entries: all of them) with its type."""
+    top, totals, part_keys, mesh_keys = schema_keys()
+    assert {"prep_version", "settings", "totals", "parts"} <= top  # the parser itself works
+    assert {"source", "status", "error", "max_deviation_mm", "bytes", "meshes"} <= part_keys
+    assert {"name", "triangles", "guarantee", "faces_unmeasured", "message"} <= mesh_keys
+    assert top <= set(report), top - set(report)
+    assert report["prep_version"] == __version__
+    assert isinstance(report["settings"], dict)
+    assert totals <= set(report["totals"]), totals - set(report["totals"])
+    t = report["totals"]
+    assert t["files"] == len(report["parts"])
+    assert t["ok"] + t["failed"] == t["files"]
+    assert t["ok"] == sum(p["status"] == "ok" for p in report["parts"])
+    assert t["triangles"] == sum(p.get("triangles") or 0 for p in report["parts"])
+    for p in report["parts"]:
+        assert p["status"] in ("ok", "failed"), p["status"]
+        for key in ("source", "output", "status", "error"):
+            assert key in p, (key, p["source"])
+        if p["status"] != "ok":
+            assert p["output"] is None
+            assert isinstance(p["error"], str) and p["error"]
+            continue
+        missing = part_keys - set(p)
+        assert not missing, f"{p['source']}: missing {sorted(missing)}"
+        assert p["error"] is None
+        assert p["format"] in ("step", "iges")
+        assert p["guarantee"] in GUARANTEES
+        assert isinstance(p["triangles"], int) and isinstance(p["triangles_drawn"], int)
+        assert p["triangles_drawn"] >= p["triangles"] > 0
+        for k in ("max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "model_tolerance_mm",
+                  "open_edge_length_mm", "seconds"):
+            assert isinstance(p[k], float) and math.isfinite(p[k]) and p[k] >= 0, (k, p[k])
+        assert p["p99_deviation_mm"] <= p["max_deviation_mm"]
+        assert set(p["bytes"]) >= {"POSITION", "NORMAL", "indices", "json", "total"}
+        assert set(p["seconds_by_stage"]) >= {"read", "mesh", "measure", "write"}
+        assert os.path.getsize(p["output"]) == p["bytes"]["total"]
+        assert p["meshes"], p["source"]
+        for m in p["meshes"]:
+            missing = mesh_keys - set(m)
+            assert not missing, f"{p['source']} mesh {m.get('name')}: missing {sorted(missing)}"
+            assert m["guarantee"] in GUARANTEES
+            assert m["instances"] >= 1
+        assert sum(m["triangles"] for m in p["meshes"]) == p["triangles"]
+        assert sum(m["triangles"] * m["instances"] for m in p["meshes"]) == p["triangles_drawn"]
+
+
+def check_deviation(p: dict) -> None:
+    """The guarantee: measured deviation within the requested tolerance or the file's own
+    model tolerance, whichever is larger, unless the report says refinement stopped."""
+    bound = max(p["tolerance_mm"], p["model_tolerance_mm"])
+    if p["guarantee"] in ("met", "model_tolerance"):
+        assert p["max_deviation_mm"] <= bound, (p["source"], p["max_deviation_mm"], bound)
+    else:
+        assert any(m["message"] for m in p["meshes"]), p
+
+
+def one_error_line(stderr: str) -> str:
+    lines = [ln for ln in stderr.splitlines() if ln.startswith("prep: error:")]
+    assert len(lines) == 1, f"expected one 'prep: error:' line in stderr, got {stderr!r}"
+    return lines[0]
+
+
+def leftovers(out_dir: Path) -> list[str]:
+    return [p.name for p in out_dir.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]
+
+
+# --------------------------------------------------------------------------- (a) wheel assembly
+
+
+@pytest.fixture(scope="module")
+def wheels(tmp_path_factory):
+    out = tmp_path_factory.mktemp("wheels")
+    code = main(["batch", str(SAMPLES / "wheel_assembly.step"), "-o", str(out), "--tolerance", COARSE,
+                 "-q"])
+    glb = out / "wheel_assembly.glb"
+    report = json.loads((out / "report.json").read_text(encoding="utf-8")) \
+        if (out / "report.json").exists() else None
+    doc = read_glb(glb)[0] if glb.exists() else None
+    return {"code": code, "out": out, "glb": glb, "report": report, "doc": doc}
+
+
+def test_wheels_exit_and_files(wheels):
+    assert wheels["code"] == EXIT_OK, wheels["report"]
+    assert wheels["glb"].is_file()
+    assert sorted(p.name for p in wheels["out"].iterdir()) == ["report.json", "wheel_assembly.glb"]
+
+
+def test_wheels_validate_clean(wheels, validator):
+    assert_valid(validator, [wheels["glb"]])
+
+
+def test_wheels_instances_share_meshes(wheels):
+    doc = wheels["doc"]
+    by_name: dict[str, list[dict]] = {}
+    for node in doc["nodes"]:
+        by_name.setdefault(node.get("name", ""), []).append(node)
+    meshes = {}
+    for kind in ("rim", "tyre"):
+        idx = set()
+        for c in CORNERS:
+            nodes = by_name.get(f"{kind}_{c}")
+            assert nodes and len(nodes) == 1, f"node {kind}_{c}: {nodes}"
+            assert "mesh" in nodes[0], f"{kind}_{c} carries no mesh"
+            idx.add(nodes[0]["mesh"])
+        assert len(idx) == 1, f"{kind} nodes reference meshes {idx}, not one shared mesh"
+        meshes[kind] = idx.pop()
+        assert doc["meshes"][meshes[kind]].get("name") == kind
+    body = [n for n in doc["nodes"] if n.get("name") == "body"]
+    assert len(body) == 1 and "mesh" in body[0]
+    meshes["body"] = body[0]["mesh"]
+    assert len(set(meshes.values())) == 3
+    assert len(doc["meshes"]) == 3  # each prototype stored once
+    # Placements differ: four wheels at four corners.
+    translations = {tuple(np.round(n.get("translation", (0, 0, 0)), 3))
+                    for n in doc["nodes"] if n.get("name", "").startswith("rim_")}
+    assert len(translations) == 4
+
+
+def test_wheels_colours(wheels):
+    doc = wheels["doc"]
+    mesh_of = {doc["meshes"][n["mesh"]]["name"]: n["mesh"] for n in doc["nodes"] if "mesh" in n}
+    for name, want in (("rim", SILVER), ("body", RED), ("tyre", TYRE_BLACK)):
+        colors = mesh_colors(doc, mesh_of[name])
+        assert colors, name
+        for c in colors:
+            assert len(c) == 4 and c[3] == 1.0, (name, c)
+            assert np.allclose(c[:3], want, atol=0.01), (name, c, want)
+
+
+def test_wheels_in_metres(wheels):
+    lo, hi = world_bbox_m(wheels["doc"])
+    size = hi - lo
+    assert abs(size[0] - 4.0) < 0.002, size  # 4 m long, X along the car
+    assert 1.5 < size[1] < 2.5 and 1.0 < size[2] < 1.5, size
+    assert abs(lo[2]) < 0.002, lo  # ground at z = 0 (the tyres touch it)
+    extras = wheels["doc"]["asset"].get("extras", {})
+    assert extras.get("unit") in ("m", "metre", "meter"), extras
+
+
+def test_wheels_report(wheels):
+    report = wheels["report"]
+    check_report_schema(report)
+    assert report["totals"] == {**report["totals"], "files": 1, "ok": 1, "failed": 0}
+    assert report["settings"]["chord_tolerance_mm"] == float(COARSE)
+    (p,) = report["parts"]
+    assert p["status"] == "ok" and p["unit"] in ("m", "metre", "meter") and p["format"] == "step"
+    assert Path(p["output"]).resolve() == wheels["glb"].resolve()
+    assert p["tolerance_mm"] == float(COARSE)
+    check_deviation(p)
+    assert p["max_deviation_mm"] > 0  # it was measured
+    names = {m["name"]: m for m in p["meshes"]}
+    assert set(names) == {"body", "rim", "tyre"}
+    assert names["rim"]["instances"] == names["tyre"]["instances"] == 4
+    assert names["body"]["instances"] == 1
+    for m in p["meshes"]:
+        assert m["max_deviation_mm"] <= max(m["tolerance_mm"], p["model_tolerance_mm"]), m
+    # Closed solids: no open edges in any prototype mesh.
+    assert p["open_edges"] == 0 and p["non_manifold_edges"] == 0
+
+
+def test_wheels_report_matches_glb(wheels):
+    """Triangle counts in the report are the ones in the file."""
+    doc, p = wheels["doc"], wheels["report"]["parts"][0]
+    stored = sum(mesh_triangles(doc, i) for i in range(len(doc["meshes"])))
+    drawn = sum(mesh_triangles(doc, doc["nodes"][i]["mesh"]) for i, _ in world_nodes(doc)
+                if "mesh" in doc["nodes"][i])
+    assert stored == p["triangles"]
+    assert drawn == p["triangles_drawn"]
+    by_name = {m["name"]: m["triangles"] for m in p["meshes"]}
+    for mesh in doc["meshes"]:
+        assert mesh_triangles(doc, doc["meshes"].index(mesh)) == by_name[mesh["name"]]
+
+
+def test_report_file_mode_like_glb(wheels):
+    """report.json is written atomically like the GLB, and gets the same permissions
+    (0666 less the umask), not the 0600 of a private temp file."""
+    glb_mode = stat.S_IMODE(wheels["glb"].stat().st_mode)
+    report_mode = stat.S_IMODE((wheels["out"] / "report.json").stat().st_mode)
+    assert report_mode == glb_mode, f"report.json {report_mode:o}, GLB {glb_mode:o}"
+
+
+# --------------------------------------------------------------------------- (b) mixed batch
+
+
+GOOD = {  # relative path in the input tree -> sample
+    "rim.step": "rim.step",
+    "nested/deeper/rim.step": "rim.step",  # same stem twice: names must not collide
+    "nested/PANEL.STEP": "body_panel.step",
+    "nested/deeper/quilt.igs": "patches.igs",
+}
+BROKEN = ("empty.stp", "nested/half.step", "nested/deeper/notes.igs")
+
+
+@pytest.fixture(scope="module")
+def mixed(tmp_path_factory):
+    src = tmp_path_factory.mktemp("mixed_in")
+    for rel, sample in GOOD.items():
+        (src / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(SAMPLES / sample, src / rel)
+    (src / "empty.stp").write_bytes(b"")
+    data = (SAMPLES / "rim.step").read_bytes()
+    (src / "nested/half.step").write_bytes(data[: len(data) // 2])
+    (src / "nested/deeper/notes.igs").write_text("meeting notes, not IGES\n", encoding="utf-8")
+    (src / "nested/readme.txt").write_text("not picked up\n", encoding="utf-8")
+    out = tmp_path_factory.mktemp("mixed_out")
+    return {"src": src, "out": out}
+
+
+def test_mixed_batch(mixed, validator, capsys):
+    src, out = mixed["src"], mixed["out"]
+    code = main(["batch", str(src), "-o", str(out), "--tolerance", COARSE, "--jobs", "2"])
+    captured = capsys.readouterr()
+    assert code == EXIT_PART_FAILED, captured.err
+
+    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    check_report_schema(report)
+    entries = {str(Path(p["source"]).relative_to(src)): p for p in report["parts"]}
+    assert set(entries) == set(GOOD) | set(BROKEN)  # readme.txt is not a CAD file
+    assert report["totals"]["ok"] == len(GOOD) and report["totals"]["failed"] == len(BROKEN)
+
+    glbs = []
+    for rel in GOOD:
+        p = entries[rel]
+        assert p["status"] == "ok", p["error"]
+        glb = Path(p["output"])
+        assert glb.parent == out and glb.suffix == ".glb" and glb.is_file()
+        check_deviation(p)
+        glbs.append(glb)
+    assert len(set(glbs)) == len(GOOD), "two inputs were written to one GLB"
+
+    for rel in BROKEN:
+        p = entries[rel]
+        assert p["status"] == "failed"
+        assert p["output"] is None
+        err = p["error"]
+        assert "\n" not in err and "\r" not in err, err
+        assert p["source"] in err, f"error does not name its file: {err!r}"
+        assert "internal error" not in err, err
+        # and the CLI said so on stderr, one line per failed file
+        assert sum(1 for ln in captured.err.splitlines()
+                   if ln.startswith("prep: failed:") and p["source"] in ln) == 1, captured.err
+        assert not (out / (Path(rel).stem + ".glb")).exists()
+
+    assert not leftovers(out), leftovers(out)
+    assert sorted(p.name for p in out.iterdir()) == sorted([g.name for g in glbs] + ["report.json"])
+    assert_valid(validator, glbs)
+    # the summary table lists every file, the broken ones as FAILED
+    assert captured.out.count("FAILED") == len(BROKEN), captured.out
+
+
+def test_same_stem_outputs_hold_the_same_part(mixed):
+    """Both rim.step copies went to distinct GLBs that hold the same mesh."""
+    report = json.loads((mixed["out"] / "report.json").read_text(encoding="utf-8"))
+    rims = [p for p in report["parts"] if Path(p["source"]).name == "rim.step"]
+    assert len(rims) == 2 and rims[0]["output"] != rims[1]["output"]
+    assert rims[0]["triangles"] == rims[1]["triangles"]
+
+
+# --------------------------------------------------------------------------- (c) usage errors
+
+
+def _usage(tmp_path, argv, capsys):
+    """Run main() in-process; (exit code, captured output, the output dir it was given)."""
+    out = tmp_path / "out"
+    argv = [a.replace("{OUT}", str(out)) for a in argv]
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse errors leave through SystemExit
+        code = e.code
+    return code, capsys.readouterr(), out
+
+
+USAGE_CASES = {
+    "missing-input": (["batch", "{MISSING}", "-o", "{OUT}"], r"not found|no such|does not exist"),
+    "no-cad-files": (["batch", "{EMPTYDIR}", "-o", "{OUT}"], r"no .*files found"),
+    "unknown-flag": (["batch", "{RIM}", "-o", "{OUT}", "--frobnicate"], r"unrecognized|unknown"),
+    "negative-tolerance": (["batch", "{RIM}", "-o", "{OUT}", "--tolerance", "-1"], r"out of range|> 0|positive"),
+    "zero-tolerance": (["batch", "{RIM}", "-o", "{OUT}", "--tolerance", "0"], r"out of range|> 0|positive"),
+    "angle-too-big": (["batch", "{RIM}", "-o", "{OUT}", "--angle", "120"], r"out of range"),
+    "zero-jobs": (["batch", "{RIM}", "-o", "{OUT}", "--jobs", "0"], r"out of range"),
+    "not-a-number": (["batch", "{RIM}", "-o", "{OUT}", "--tolerance", "fine"], r"invalid float|invalid"),
+    "no-output": (["batch", "{RIM}"], r"required"),
+    "bad-config-key": (["batch", "{RIM}", "-o", "{OUT}", "-c", "{BADCFG}"], r"unknown key"),
+}
+
+
+@pytest.mark.parametrize("case", list(USAGE_CASES), ids=list(USAGE_CASES))
+def test_usage_errors_exit_2(tmp_path, capsys, case):
+    argv, cause = USAGE_CASES[case]
+    empty = tmp_path / "nothing_here"
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no CAD\n", encoding="utf-8")
+    badcfg = tmp_path / "bad.yaml"
+    badcfg.write_text("tessellation:\n  chord_tolerance_mm: 0.2\n  wobble: 3\n", encoding="utf-8")
+    subst = {"{MISSING}": str(tmp_path / "no_such.step"), "{EMPTYDIR}": str(empty),
+             "{RIM}": str(SAMPLES / "rim.step"), "{BADCFG}": str(badcfg)}
+    argv = [subst.get(a, a) for a in argv]
+    code, captured, out = _usage(tmp_path, argv, capsys)
+    assert code == EXIT_USAGE, (code, captured.err)
+    line = one_error_line(captured.err)
+    assert re.search(cause, line, flags=re.I), line
+    assert not out.exists(), "a usage error must not start converting"
+    if case == "bad-config-key":
+        assert f"{badcfg}:3:" in line, line  # file and line of the mistake
+        assert "wobble" in line
+
+
+def test_negative_tolerance_names_the_flag_given(tmp_path, capsys):
+    """The message names the flag the user typed (--tolerance), not a field name that is
+    no flag of this command."""
+    code, captured, _ = _usage(tmp_path, ["batch", str(SAMPLES / "rim.step"), "-o", "{OUT}",
+                                             "--tolerance", "-1"], capsys)
+    assert code == EXIT_USAGE
+    line = one_error_line(captured.err)
+    assert re.search(r"(^|[\s:'\"])--tolerance\b", line), line
+    flags = set(re.findall(r"--[a-z][a-z-]*", line))
+    help_text = subprocess.run([sys.executable, "-m", "prep.cli", "batch", "--help"], cwd=REPO,
+                               capture_output=True, text=True, timeout=120).stdout
+    for flag in flags:
+        assert re.search(rf"{re.escape(flag)}\b", help_text), f"{flag} is not a flag of prep batch"
+
+
+def test_usage_error_exit_code_of_the_process(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "prep.cli", "batch", str(tmp_path / "missing.step"),
+                           "-o", str(tmp_path / "out")], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == EXIT_USAGE, proc.stderr
+    line = one_error_line(proc.stderr)
+    assert "missing.step" in line
+    proc = subprocess.run([sys.executable, "-m", "prep.cli"], cwd=REPO, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == EXIT_USAGE
+
+
+# --------------------------------------------------------------------------- (d) version
+
+
+def test_version():
+    proc = subprocess.run([sys.executable, "-m", "prep.cli", "--version"], cwd=REPO,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == f"prep {__version__}"
+    assert re.fullmatch(r"\d+\.\d+\.\d+([.-]?\w+)*", __version__)
+
+
+def test_version_in_process(capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code in (0, None)
+    assert capsys.readouterr().out.strip() == f"prep {__version__}"
+
+
+# --------------------------------------------------------------------------- (e) determinism
+
+
+def test_jobs_do_not_change_a_byte(tmp_path):
+    src = tmp_path / "in"
+    src.mkdir()
+    shutil.copyfile(SAMPLES / "rim.step", src / "rim.step")
+    shutil.copyfile(SAMPLES / "patches.igs", src / "patches.igs")
+    outs = {}
+    for jobs in ("1", "2"):
+        out = tmp_path / f"out{jobs}"
+        assert main(["batch", str(src), "-o", str(out), "--tolerance", COARSE, "--jobs", jobs, "-q"]) == 0
+        outs[jobs] = out
+    names = sorted(p.name for p in outs["1"].glob("*.glb"))
+    assert names == ["patches.glb", "rim.glb"]
+    assert names == sorted(p.name for p in outs["2"].glob("*.glb"))
+    for name in names:
+        a, b = (outs["1"] / name).read_bytes(), (outs["2"] / name).read_bytes()
+        assert a == b, f"{name}: --jobs 1 and --jobs 2 differ"
+    # The reports agree on everything but timings and the jobs setting.
+    def stable(report_dir):
+        r = json.loads((report_dir / "report.json").read_text(encoding="utf-8"))
+        r["settings"].pop("jobs")
+        r["totals"].pop("seconds")
+        for p in r["parts"]:
+            p.pop("seconds"), p.pop("seconds_by_stage")
+            p["output"] = Path(p["output"]).name
+        return r
+    assert stable(outs["1"]) == stable(outs["2"])

@@ -1,0 +1,270 @@
+"""The whole public corpus through `prep.batch.run_batch`: nothing crashes, every output is
+valid glTF, the deviation guarantee holds or the report says why not.
+
+In:  every STEP/IGES file under ../shared/cad_corpus (40 files, ~39 MiB; see its
+     SOURCES.md), converted once per session at CORPUS_TOLERANCE_MM with 2 workers.
+Out: assertions on report.json entries and the GLB files (Khronos validator, names).
+Units: mm in the report; the GLB names as UTF-8 text.
+
+Run time (2 cores, jobs=2): see the table in the module's docstring of the run fixture and
+the summary this module prints. Skipped when the corpus is not beside the checkout.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import struct
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:  # lets `pytest tests/test_corpus.py` run from anywhere
+    sys.path.insert(0, str(REPO))
+
+CORPUS = REPO.parent / "shared" / "cad_corpus"
+
+pytestmark = [pytest.mark.corpus, pytest.mark.slow]
+
+if not CORPUS.is_dir():
+    pytest.skip("../shared/cad_corpus not found: corpus tests need the shared data beside the "
+                "checkout", allow_module_level=True)
+
+from prep import validate  # noqa: E402
+from prep.batch import run_batch  # noqa: E402
+from prep.cad import CAD_SUFFIXES, find_cad_files  # noqa: E402
+from prep.config import Settings  # noqa: E402
+from prep.errors import PrepError  # noqa: E402
+
+# Chosen from measured whole-corpus times (see the report of the engineer who wrote this
+# module): the finest tolerance that keeps the module under ~10 minutes on 2 cores.
+CORPUS_TOLERANCE_MM = float(os.environ.get("PREP_CORPUS_TOLERANCE_MM", "0.2"))
+JOBS = 2
+STOPPED = ("budget_triangles", "budget_time", "rounds", "stalled")
+
+RUSSIAN = "occt/bug31670_russian.stp"
+RUSSIAN_NAMES = {"Сборка1", "Дет1", "Дет2", "Дет3", "Дет4", "Дет5", "Дет6", "Дет7", "Дет8"}
+VALVE = "occt/bug33398.step"
+VALVE_NAME = "Вентиль 3_4 М-М"
+TESSELLATED = "occt/nist_ftc_08_asme1_ap242-2.stp"
+CLOSED_SOLIDS = ("occt/screw.step", "occt/linkrods.step", "gmsh/wrenchnut.stp")
+
+
+def _sources_geometry() -> dict[str, dict]:
+    """Per file, what SOURCES.md measured: {"valid": BRepCheck valid, "free_edges": int,
+    "solids": int}."""
+    out = {}
+    text = (CORPUS / "SOURCES.md").read_text(encoding="utf-8")
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.split("|")]
+        geometry = next((c for c in cells if "BRepCheck" in c), None)
+        if len(cells) < 3 or geometry is None or not (CORPUS / cells[1]).is_file():
+            continue
+        free = re.search(r"free edges (\d+)", geometry)
+        solids = re.match(r"(\d+) solid", geometry)
+        out[cells[1]] = {"valid": "BRepCheck valid" in geometry,
+                         "free_edges": int(free.group(1)) if free else None,
+                         "solids": int(solids.group(1)) if solids else 0}
+    return out
+
+
+SOURCES = _sources_geometry()
+# B-reps OCCT itself finds valid: every face has a surface and a boundary to mesh.
+VALID = sorted(f for f, g in SOURCES.items() if g["valid"])
+# ... and closed (no free B-rep edge, solids only): their meshes must be closed too.
+WATERTIGHT = sorted(f for f, g in SOURCES.items()
+                    if g["valid"] and g["free_edges"] == 0 and g["solids"] > 0)
+
+
+# --------------------------------------------------------------------------- fixtures
+
+
+def _rel(source: str) -> str:
+    return Path(source).resolve().relative_to(CORPUS.resolve()).as_posix()
+
+
+@pytest.fixture(scope="session")
+def corpus(tmp_path_factory):
+    """The corpus converted once: {"report", "entries" (by path relative to the corpus),
+    "out", "seconds"}."""
+    files = find_cad_files([CORPUS])
+    out = tmp_path_factory.mktemp("corpus_out")
+    settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS)
+    t0 = time.perf_counter()
+    report = run_batch(files, out, settings, jobs=JOBS)
+    seconds = time.perf_counter() - t0
+    entries = {_rel(p["source"]): p for p in report["parts"]}
+    return {"files": files, "report": report, "entries": entries, "out": out, "seconds": seconds}
+
+
+@pytest.fixture(scope="session")
+def validator():
+    if shutil.which("node") is None:
+        pytest.skip("node is not on PATH; the Khronos glTF validator needs Node.js")
+    if not validate.validator_available():
+        try:
+            validate.install_validator()
+        except PrepError as e:
+            pytest.fail(f"{e}\nInstall it by hand, from {REPO}: {validate.INSTALL_COMMAND}")
+        problem = validate.validator_problem()
+        if problem:
+            pytest.fail(problem)
+    return validate.validate_gltf
+
+
+def read_glb_json(path) -> dict:
+    data = Path(path).read_bytes()
+    magic, version, length = struct.unpack_from("<III", data, 0)
+    assert magic == 0x46546C67 and version == 2 and length == len(data)
+    jlen, jtype = struct.unpack_from("<II", data, 12)
+    assert jtype == 0x4E4F534A
+    return json.loads(data[20:20 + jlen].decode("utf-8"))
+
+
+def ok_entry(corpus, rel: str) -> dict:
+    p = corpus["entries"][rel]
+    assert p["status"] == "ok", f"{rel}: {p['error']}"
+    return p
+
+
+def bound_mm(p: dict) -> float:
+    return max(p["tolerance_mm"], p["model_tolerance_mm"])
+
+
+# --------------------------------------------------------------------------- tests
+
+
+def test_summary_table(corpus, capsys):
+    """Prints the per-file table (shown also without -s)."""
+    rows = [f"corpus at {CORPUS_TOLERANCE_MM:g} mm, jobs={JOBS}: {corpus['seconds']:.1f} s wall"]
+    rows.append(f"{'file':38s} {'status':6s} {'guarantee':16s} {'triangles':>10s} "
+                f"{'max dev':>8s} {'bound':>7s} {'open':>6s} {'s':>6s}")
+    for rel, p in sorted(corpus["entries"].items()):
+        if p["status"] == "ok":
+            rows.append(f"{rel:38s} {'ok':6s} {p['guarantee']:16s} {p['triangles']:10,d} "
+                        f"{p['max_deviation_mm']:8.4f} {bound_mm(p):7.4f} {p['open_edges']:6d} "
+                        f"{p['seconds']:6.1f}")
+        else:
+            rows.append(f"{rel:38s} FAILED {p['error']}")
+    t = corpus["report"]["totals"]
+    rows.append(f"total: {t['ok']} ok, {t['failed']} failed, {t['triangles']:,} triangles")
+    with capsys.disabled():
+        print("\n" + "\n".join(rows))
+    assert len(rows) == len(corpus["entries"]) + 3
+
+
+def test_every_file_has_an_entry(corpus):
+    on_disk = sorted(p.relative_to(CORPUS).as_posix() for p in CORPUS.rglob("*")
+                     if p.is_file() and p.suffix.lower() in CAD_SUFFIXES)
+    assert len(on_disk) >= 40, on_disk  # SOURCES.md lists 40
+    assert sorted(corpus["entries"]) == on_disk
+    report = corpus["report"]
+    assert report["totals"]["files"] == len(on_disk)
+    assert report["totals"]["ok"] + report["totals"]["failed"] == len(on_disk)
+    assert (corpus["out"] / "report.json").is_file()
+
+
+def test_no_crash_and_failures_are_clean(corpus):
+    """A file either converts or fails with one line naming it; never a crashed worker
+    or an internal error (a bug in prep, not bad data)."""
+    problems = []
+    for rel, p in sorted(corpus["entries"].items()):
+        if p["status"] == "ok":
+            continue
+        err = p["error"] or ""
+        assert p["status"] == "failed" and p["output"] is None, p
+        if "\n" in err or "\r" in err or p["source"] not in err:
+            problems.append(f"{rel}: not one line naming the file: {err!r}")
+        if "internal error" in err or "worker process crashed" in err:
+            problems.append(f"{rel}: {err}")
+    assert not problems, "\n".join(problems)
+
+
+def test_outputs_validate_clean(corpus, validator):
+    glbs = [p["output"] for p in corpus["entries"].values() if p["status"] == "ok"]
+    assert glbs
+    for g in glbs:
+        assert Path(g).is_file(), g
+    reports = validator(glbs)
+    bad = {Path(g).name: (reports[g]["numErrors"], reports[g]["numWarnings"],
+                          sorted({m.get("code") for m in reports[g]["messages"]
+                                  if m.get("severity", 0) <= 1}))
+           for g in glbs if reports[g]["numErrors"] or reports[g]["numWarnings"]}
+    assert not bad, f"validator errors/warnings (errors, warnings, codes): {bad}"
+    leftovers = [p.name for p in corpus["out"].iterdir()
+                 if p.name.startswith(".") or p.name.endswith(".tmp")]
+    assert not leftovers, leftovers
+
+
+def test_deviation_guarantee(corpus):
+    """max_deviation_mm <= max(tolerance, the file's model tolerance), unless refinement
+    stopped (budget / rounds / stall), in which case the report's message says so."""
+    problems = []
+    for rel, p in sorted(corpus["entries"].items()):
+        if p["status"] != "ok":
+            continue
+        if p["guarantee"] in STOPPED:
+            stopped = [m for m in p["meshes"] if m["guarantee"] in STOPPED]
+            if not stopped or not all(m["guarantee"] in (m["message"] or "") for m in stopped):
+                problems.append(f"{rel}: guarantee {p['guarantee']} but the messages are "
+                                f"{[m['message'] for m in p['meshes']]}")
+            continue
+        assert p["guarantee"] in ("met", "model_tolerance"), (rel, p["guarantee"])
+        if p["max_deviation_mm"] > bound_mm(p):
+            problems.append(f"{rel}: max deviation {p['max_deviation_mm']:.4g} mm > "
+                            f"{bound_mm(p):.4g} mm with guarantee {p['guarantee']!r}")
+    assert not problems, "\n".join(problems)
+
+
+def test_cyrillic_names(corpus):
+    for rel, wanted in ((RUSSIAN, RUSSIAN_NAMES), (VALVE, {VALVE_NAME})):
+        doc = read_glb_json(ok_entry(corpus, rel)["output"])
+        names = {n.get("name", "") for n in doc.get("nodes", [])}
+        cyrillic = {n for n in names if any("\u0400" <= c <= "\u04ff" for c in n)}
+        assert cyrillic, f"{rel}: no Cyrillic node names in {sorted(names)}"
+        # and no mojibake (cp1251 / UTF-8 bytes shown as Latin-1 letters)
+        assert not any("\u00c0" <= c <= "\u00ff" for n in names for c in n), sorted(names)
+        assert wanted <= names, f"{rel}: {sorted(wanted - names)} missing from {sorted(names)}"
+
+
+def test_tessellated_only_file(corpus):
+    """AP242 with COMPLEX_TRIANGULATED_FACE only: the file's own triangles come through;
+    there is no exact surface to measure against."""
+    p = ok_entry(corpus, TESSELLATED)
+    assert p["triangles"] > 0
+    unmeasured = sum(m["faces_unmeasured"] for m in p["meshes"])
+    assert unmeasured > 0, p["meshes"]
+
+
+@pytest.mark.parametrize("rel", CLOSED_SOLIDS)
+def test_closed_solids_stay_closed(corpus, rel):
+    p = ok_entry(corpus, rel)
+    assert p["open_edges"] == 0, (p["open_edges"], p["open_edge_length_mm"])
+    assert p["non_manifold_edges"] == 0
+    assert p["guarantee"] in ("met", "model_tolerance")
+
+
+def test_sources_parsed():
+    assert len(SOURCES) >= 40, sorted(SOURCES)
+    assert set(CLOSED_SOLIDS) <= set(WATERTIGHT)
+    assert TESSELLATED not in VALID  # SOURCES.md: BRepCheck INVALID
+
+
+@pytest.mark.parametrize("rel", VALID)
+def test_valid_breps_mesh_every_face(corpus, rel):
+    """Every face of a valid B-rep gets triangles: none is silently left out (a hole)."""
+    p = ok_entry(corpus, rel)
+    unmeshed = [m["message"] for m in p["meshes"] if "could not be meshed" in (m["message"] or "")]
+    assert not unmeshed, f"{rel}: {unmeshed}"
+
+
+@pytest.mark.parametrize("rel", WATERTIGHT)
+def test_watertight_breps_give_closed_meshes(corpus, rel):
+    """No free B-rep edge in the file: no open edge in the mesh (no crack, no hole)."""
+    p = ok_entry(corpus, rel)
+    assert p["open_edges"] == 0, (p["open_edges"], round(p["open_edge_length_mm"], 3))
