@@ -52,4 +52,6 @@ material: null
 # OCCT already meshes each part with parallel threads and CI has 2 cores: more parts at
 # once would only oversubscribe them.
 jobs: 1
+# OCCT can hang on bad data: a file still running after this long is killed and reported.
+part_timeout_s: 900
 validate_gltf: false

@@ -11,7 +11,6 @@ must cost one file, not the batch.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import hashlib
 import json
 import multiprocessing
@@ -147,46 +146,107 @@ def convert_file(source: str, output: str, settings) -> dict:
     return entry
 
 
+def _worker(conn) -> None:
+    """Worker process: convert the files it is sent until it gets None."""
+    while True:
+        task = conn.recv()
+        if task is None:
+            return
+        conn.send(convert_file(*task))
+
+
+class _Slot:
+    """One worker process and the file it is converting."""
+
+    def __init__(self, ctx):
+        self.ctx = ctx
+        self.proc = None
+        self.conn = None
+        self.task = None
+        self.started = 0.0
+
+    def start(self, task) -> None:
+        if self.proc is None or not self.proc.is_alive():
+            parent, child = self.ctx.Pipe()
+            self.proc = self.ctx.Process(target=_worker, args=(child,), daemon=True)
+            self.proc.start()
+            child.close()
+            self.conn = parent
+        self.conn.send(task)
+        self.task = task
+        self.started = time.monotonic()
+
+    def kill(self) -> None:
+        if self.proc is not None:
+            self.proc.kill()
+            self.proc.join()
+        self.proc = self.conn = self.task = None
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.is_alive():
+            self.conn.send(None)
+            self.proc.join(timeout=10)
+        self.kill()
+
+
+def _failed(src: str, error: str, seconds: float | None) -> dict:
+    return {"source": src, "output": None, "status": "failed", "error": error, "seconds": seconds}
+
+
 def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, progress=None) -> dict:
     """Convert every file, `jobs` worker processes at a time; write OUT/report.json.
 
-    A worker that dies (a segfault inside OCCT) fails its file only: the pool is rebuilt
-    and the remaining files go on. `progress(entry)` is called as each file finishes.
+    A worker that dies (a segfault inside OCCT) or runs past `settings.part_timeout_s`
+    fails its file only: it is killed, replaced, and the other files go on.
+    `progress(entry)` is called as each file finishes.
     """
+    from multiprocessing.connection import wait
+
     out_dir.mkdir(parents=True, exist_ok=True)
     names = output_names(files)
-    todo = [(str(f), str(out_dir / n)) for f, n in zip(files, names)]
+    pending = [(str(f), str(out_dir / n), settings) for f, n in zip(files, names)]
+    pending.reverse()  # pop() from the end keeps the input order
     results: dict[str, dict] = {}
     t0 = time.perf_counter()
+    timeout = float(getattr(settings, "part_timeout_s", 900.0))
     # spawn: a forked child would inherit OCCT's global state and any threads mid-flight.
     ctx = multiprocessing.get_context("spawn")
-    while todo:
-        pool = cf.ProcessPoolExecutor(max_workers=max(1, jobs), mp_context=ctx)
-        futures = {pool.submit(convert_file, src, out, settings): (src, out) for src, out in todo}
-        broken = False
-        for fut in cf.as_completed(futures):
-            src, out = futures[fut]
-            try:
-                entry = fut.result()
-            except cf.process.BrokenProcessPool:
-                broken = True
-                continue
-            results[src] = entry
-            if progress:
-                progress(entry)
-        pool.shutdown(wait=True, cancel_futures=True)
-        todo = [(s, o) for s, o in todo if s not in results]
-        if broken and todo:
-            # Which file killed the worker is unknown when several ran: rerun the rest one
-            # at a time, so the next crash names its file exactly.
-            if jobs > 1:
-                jobs = 1
-                continue
-            src, out = todo.pop(0)
-            results[src] = {"source": src, "output": None, "status": "failed", "seconds": None,
-                            "error": f"{src}: the worker process crashed (OCCT failure on this file)"}
-            if progress:
-                progress(results[src])
+    slots = [_Slot(ctx) for _ in range(max(1, min(jobs, len(pending))))]
+
+    def finish(entry: dict) -> None:
+        results[entry["source"]] = entry
+        if progress:
+            progress(entry)
+
+    try:
+        while pending or any(s.task for s in slots):
+            for slot in slots:
+                if slot.task is None and pending:
+                    slot.start(pending.pop())
+            busy = [s for s in slots if s.task]
+            now = time.monotonic()
+            next_deadline = min(s.started + timeout for s in busy)
+            ready = wait([s.conn for s in busy], timeout=max(0.0, min(next_deadline - now, 5.0)))
+            for slot in busy:
+                src = slot.task[0]
+                if slot.conn in ready:
+                    try:
+                        entry = slot.conn.recv()
+                    except (EOFError, OSError):
+                        code = slot.proc.exitcode if slot.proc else None
+                        slot.kill()
+                        finish(_failed(src, f"{src}: the worker process crashed (exit code {code}) "
+                                            "inside OCCT on this file", None))
+                        continue
+                    slot.task = None
+                    finish(entry)
+                elif time.monotonic() - slot.started > timeout:
+                    slot.kill()
+                    finish(_failed(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
+                                        "the worker was killed", timeout))
+    finally:
+        for slot in slots:
+            slot.stop()
     parts = [results[str(f)] for f in files]
     report = {
         "prep_version": __version__,

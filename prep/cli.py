@@ -37,6 +37,8 @@ def _tessellation_flags(p: argparse.ArgumentParser) -> None:
                    help="measure the deviation but do not refine faces over the tolerance")
     p.add_argument("--material", metavar="PRESET", help="give every part this material preset")
     p.add_argument("--jobs", "-j", type=int, metavar="N", help="worker processes")
+    p.add_argument("--part-timeout", type=float, metavar="S",
+                   help="kill and fail a file whose conversion runs longer than S seconds")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,7 +66,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 _FLAG_NAMES = {"chord_tolerance_mm": "--tolerance", "chord_tolerance_rel": "--tolerance-rel",
                "angle_deg": "--angle", "max_edge_length_mm": "--max-edge",
-               "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material"}
+               "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material",
+               "part_timeout_s": "--part-timeout"}
 
 
 def _cli_flags(args) -> dict:
@@ -77,6 +80,7 @@ def _cli_flags(args) -> dict:
         "guarantee": False if args.no_guarantee else None,
         "material": args.material,
         "jobs": args.jobs,
+        "part_timeout_s": args.part_timeout,
     }
 
 

@@ -38,6 +38,7 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
         chord_tolerance_mm: 0.05 # any tessellation key except mesh_algo
     material: null               # preset name (only recorded for now)
     jobs: 1                      # >= 1
+    part_timeout_s: 900          # per input file, s: a worker running longer is killed
     name_codepage: auto          # "auto" or a Python text codec (cp1252, shift_jis, ...)
     validate_gltf: false
 
@@ -83,7 +84,7 @@ MESH_ALGOS = ("delabella", "watson")  # the keys of prep.tessellate._ALGOS (a te
 OVERRIDE_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg",
                    "max_edge_length_mm", "guarantee", "max_triangles", "max_seconds")
 TESSELLATION_KEYS = OVERRIDE_FIELDS + ("mesh_algo",)
-TOP_SETTING_KEYS = ("overrides", "material", "jobs", "name_codepage", "validate_gltf")
+TOP_SETTING_KEYS = ("overrides", "material", "jobs", "part_timeout_s", "name_codepage", "validate_gltf")
 _TOLERANCES = ("chord_tolerance_mm", "chord_tolerance_rel")
 
 # Bumped whenever the meaning of a field changes, so that old cache entries stop matching.
@@ -205,11 +206,12 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "mesh_algo": lambda v: _choice(v, MESH_ALGOS, "mesher"),
     "material": _material,
     "jobs": lambda v: _count(v, 1),
+    "part_timeout_s": lambda v: _number(v, 0, math.inf, high_open=True),
     "name_codepage": _codepage,
     "validate_gltf": _flag,
 }
 _FLOAT_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm",
-                 "max_seconds")
+                 "max_seconds", "part_timeout_s")
 
 
 def _did_you_mean(word: str, known: Iterable[str]) -> str:
@@ -292,6 +294,8 @@ class Settings:
         mesh_algo: OCCT 2D mesher, "delabella" or "watson".
         material: material preset name; only recorded for now.
         jobs: parts converted in parallel, >= 1.
+        part_timeout_s: wall-clock limit per input file, s, > 0: a file whose worker runs
+            longer (OCCT can hang on bad data) is killed and reported as failed.
         name_codepage: "auto" or the Python text codec of the names in the CAD files
             (stored under the codec's canonical name).
         overrides: per-part tessellation overrides; the first whose glob matches wins.
@@ -311,6 +315,7 @@ class Settings:
     mesh_algo: str = "delabella"
     material: str | None = None
     jobs: int = 1
+    part_timeout_s: float = 900.0
     name_codepage: str = "auto"
     overrides: tuple[Override, ...] = ()
     validate_gltf: bool = False
@@ -363,10 +368,10 @@ class Settings:
     def key(self) -> str:
         """sha256 hex of the fields that can change what is written, for a cache: equal
         settings give equal keys in every process and on every platform. `jobs` is left
-        out (how many parts run at once changes no output byte)."""
+        out (how many parts run at once changes no output byte), and so is part_timeout_s."""
         payload: dict[str, Any] = {"schema": _KEY_SCHEMA}
         for f in dataclasses.fields(self):
-            if f.name == "jobs":
+            if f.name in ("jobs", "part_timeout_s"):
                 continue
             v = getattr(self, f.name)
             if f.name == "overrides":
