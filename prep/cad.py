@@ -171,8 +171,8 @@ def decode_name(raw: str, codepage: str = "auto") -> str:
     byte survives as one code point, so the original bytes can be recovered here. Strings
     that came through STEP's \\X2\\ escapes hold real code points above 255 and are kept.
     "auto" takes UTF-8 when the bytes are valid UTF-8; otherwise Windows-1251 when most
-    letters are high bytes (Cyrillic words), else Windows-1252 (Western names with the odd
-    umlaut).
+    letters are high bytes or three come in a row (Cyrillic words), else Windows-1252
+    (Western names with the odd umlaut).
     """
     try:
         data = raw.encode("latin-1")
@@ -188,7 +188,10 @@ def decode_name(raw: str, codepage: str = "auto") -> str:
         pass
     letters = [b for b in data if chr(b).isalpha() or b >= 0xC0]
     high = sum(1 for b in letters if b >= 0xC0)
-    if letters and high / len(letters) > 0.5:
+    # Three letters in a row from 0xC0 up are a Cyrillic word read as Latin ('Âàë');
+    # Western names have their accented letters alone or in pairs ('Größe').
+    longest_run = max((len(r) for r in re.findall(rb"[\xc0-\xff]+", data)), default=0)
+    if letters and (high / len(letters) > 0.5 or longest_run >= 3):
         return data.decode("cp1251", errors="replace")
     return data.decode("cp1252", errors="replace")
 
@@ -242,7 +245,10 @@ def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
                     shutil.copyfileobj(src, dst)
             except (OSError, EOFError) as err:
                 raise CadReadError(f"corrupt gzip data ({err})", path) from err
-            model = read_cad(plain, codepage=codepage)
+            try:
+                model = read_cad(plain, codepage=codepage)
+            except CadReadError as err:  # name the file the user gave, not our temp copy
+                raise CadReadError(f"{err.reason} (inside the gzip data)", path) from err
         return CadModel(path, model.format, model.unit, model.nodes, model.roots,
                         model.prototypes, model.max_edge_tolerance_mm)
 
