@@ -159,6 +159,36 @@ def _run_mesher(shape, deflection, angle_rad, algo) -> None:
         raise TessellationError("OCCT mesher reported failure (IsDone() is false)")
 
 
+def _unmeshed(faces) -> list:
+    """The faces with a surface but no triangles."""
+    out = []
+    for f in faces:
+        tri = BRep_Tool.Triangulation_s(f, TopLoc_Location())
+        if (tri is None or tri.NbTriangles() == 0) and _has_geometry(f):
+            out.append(f)
+    return out
+
+
+def _mesh(shape, faces, deflection, angle_rad, algo) -> int:
+    """Mesh `shape` (whose faces include `faces`); where Delabella leaves a face with no
+    triangles, mesh the shape again with Watson. Returns the number of faces that needed
+    Watson.
+
+    Why: on some valid faces (e.g. IGES surfaces of extrusion of gmsh/model1.igs, 6 of 28
+    faces) OCCT 7.9.3's Delabella returns no triangles and no error flag, while Watson
+    meshes them. The second call keeps every face already meshed at this deflection (BRepMesh
+    reuses a consistent triangulation) and reuses their edge polygons, so the faces stay
+    conforming.
+    """
+    _run_mesher(shape, deflection, angle_rad, algo)
+    if algo == "watson":
+        return 0
+    missing = _unmeshed(faces)
+    if missing:
+        _run_mesher(shape, deflection, angle_rad, "watson")
+    return len(missing)
+
+
 # --------------------------------------------------------------------------- extraction
 
 def _fingerprint(face) -> tuple | None:
@@ -511,14 +541,6 @@ def _face_tolerance(face) -> float:
     return tol
 
 
-def _diagonal(faces_meshes) -> float:
-    pts = [fm.positions for fm in faces_meshes if fm is not None]
-    if not pts:
-        return 0.0
-    allp = np.concatenate(pts)
-    return float(np.linalg.norm(allp.max(axis=0) - allp.min(axis=0)))
-
-
 def _growth(face) -> float:
     if not _has_geometry(face):
         return 0.0
@@ -580,7 +602,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     estimate = _check_budget(proto, tol, diagonal_mm, growth, settings)
 
     deflection = np.full(n_faces, tol)
-    _run_mesher(proto.shape, tol, angle, settings.algo)
+    _mesh(proto.shape, faces, tol, angle, settings.algo)
     t_mesh = time.perf_counter() - t_start
     meshes: list[_FaceMesh | None] = [_extract_face(f) for f in faces]
 
@@ -752,7 +774,7 @@ def _remesh(faces, over: set[int], adjacency, deflection, angle, algo) -> set[in
     levels = sorted({float(deflection[i]) for i in redo})
     for level in levels:
         members = [faces[i] for i in range(len(faces)) if deflection[i] <= level]
-        _run_mesher(_compound(members), level, angle, algo)
+        _mesh(_compound(members), members, level, angle, algo)
     return redo
 
 

@@ -422,6 +422,22 @@ def test_same_stem_outputs_hold_the_same_part(mixed):
     assert rims[0]["triangles"] == rims[1]["triangles"]
 
 
+def test_part_timeout_fails_only_that_file(tmp_path, capsys):
+    """A file that runs past --part-timeout is killed and reported failed, one line naming
+    it; the batch still ends with a report and exit code 1, and leaves no temp files."""
+    out = tmp_path / "out"
+    src = SAMPLES / "wheel_assembly.step"  # several seconds of work: cannot finish in 0.5 s
+    code = main(["batch", str(src), "-o", str(out), "--tolerance", COARSE, "--part-timeout", "0.5", "-q"])
+    captured = capsys.readouterr()
+    assert code == EXIT_PART_FAILED, captured.err
+    report = json.loads((out / "report.json").read_text(encoding="utf-8"))
+    check_report_schema(report)
+    (p,) = report["parts"]
+    assert p["status"] == "failed" and p["output"] is None
+    assert str(src) in p["error"] and "timed out" in p["error"] and "\n" not in p["error"], p["error"]
+    assert sorted(q.name for q in out.iterdir()) == ["report.json"]
+
+
 # --------------------------------------------------------------------------- (c) usage errors
 
 

@@ -6,8 +6,20 @@ In:  every STEP/IGES file under ../shared/cad_corpus (40 files, ~39 MiB; see its
 Out: assertions on report.json entries and the GLB files (Khronos validator, names).
 Units: mm in the report; the GLB names as UTF-8 text.
 
-Run time (2 cores, jobs=2): see the table in the module's docstring of the run fixture and
-the summary this module prints. Skipped when the corpus is not beside the checkout.
+Why 0.2 mm: the whole corpus, measured on the 2-core dev box (shared, load ~5, so the wall
+times are inflated; CPU is the sum over the worker processes), jobs=2:
+
+    tolerance   wall       worker CPU   triangles    result
+    0.5 mm      261 s      173 s        2.15 M       39 ok, 1 failed
+    0.2 mm      426 s      301 s        4.42 M       40 ok
+    0.1 mm      > 1480 s   > 1300 s     -            39 files in 620 s, then
+                                                     bug22869_Spring.igs alone > 930 s CPU
+                                                     in OCCT's mesher (killed, unfinished)
+
+bug22869_Spring.igs dominates at every tolerance (one B-spline face takes ~100 s in
+BRepMesh with ControlSurfaceDeflection); PART_TIMEOUT_S caps it, so the module stays under
+~10 minutes even where that file runs long. Set PREP_CORPUS_TOLERANCE_MM to try another.
+Skipped when the corpus is not beside the checkout.
 """
 
 from __future__ import annotations
@@ -41,10 +53,10 @@ from prep.cad import CAD_SUFFIXES, find_cad_files  # noqa: E402
 from prep.config import Settings  # noqa: E402
 from prep.errors import PrepError  # noqa: E402
 
-# Chosen from measured whole-corpus times (see the report of the engineer who wrote this
-# module): the finest tolerance that keeps the module under ~10 minutes on 2 cores.
+# The finest tolerance that keeps this module under ~10 minutes on 2 cores (table above).
 CORPUS_TOLERANCE_MM = float(os.environ.get("PREP_CORPUS_TOLERANCE_MM", "0.2"))
 JOBS = 2
+PART_TIMEOUT_S = 420.0  # a file still running then fails cleanly ("timed out"), the rest go on
 STOPPED = ("budget_triangles", "budget_time", "rounds", "stalled")
 
 RUSSIAN = "occt/bug31670_russian.stp"
@@ -94,7 +106,8 @@ def corpus(tmp_path_factory):
     "out", "seconds"}."""
     files = find_cad_files([CORPUS])
     out = tmp_path_factory.mktemp("corpus_out")
-    settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS)
+    settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
+                        part_timeout_s=PART_TIMEOUT_S)
     t0 = time.perf_counter()
     report = run_batch(files, out, settings, jobs=JOBS)
     seconds = time.perf_counter() - t0
