@@ -36,6 +36,20 @@ tessellation:
   max_seconds: 300
   mesh_algo: delabella   # measured faster than watson on the samples
 
+healing:
+  # Designers' surface models arrive as loose patches; sewing makes coincident edges one
+  # edge, meshed once, so no crack opens there. null: derived per part from its size and
+  # the file's own tolerance (prep/heal.py, default_sewing_tolerance).
+  sew: true
+  sewing_tolerance_mm: null
+  # Sewing time grows faster than the face count: bound it, and report parts that hit it.
+  sew_max_faces: 20000
+  sew_max_seconds: 120
+  # After meshing: zip T-junctions, close gaps within the sewing tolerance, weld vertices.
+  weld: true
+  # Faces meeting at more than this keep split normals (hard edge); below, one normal.
+  crease_deg: 30
+
 # Matched against part (prototype) names, case-insensitively; the first match wins, and a
 # glob must match the whole name ("rim*" takes rim_FL, not front_rim).
 overrides:

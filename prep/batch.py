@@ -15,6 +15,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import signal
 import time
 import traceback
 from dataclasses import asdict
@@ -34,16 +35,33 @@ REPORT_SCHEMA = """report.json:
     {"source": path, "output": path of the GLB or null, "status": "ok" | "failed",
      "error": one-line message or null,
      "triangles": int (stored, each prototype once), "triangles_drawn": int (with instances),
-     "max_deviation_mm": float, "p99_deviation_mm": float (worst prototype's p99),
+     "max_deviation_mm": float (measured on the written mesh: the triangles healing changed
+         are measured again), "p99_deviation_mm": float (worst prototype's p99),
      "tolerance_mm": float (requested), "model_tolerance_mm": float (file's worst edge tolerance),
      "guarantee": "met" | "model_tolerance" | "budget_triangles" | "budget_time" | "rounds" | "stalled" | "off",
-     "open_edges": int, "open_edge_length_mm": float, "non_manifold_edges": int,
+     "open_edges": int, "open_edge_length_mm": float (after healing),
+     "open_edges_before": int, "open_edge_length_before_mm": float (the mesh before healing,
+         after sewing), "crack_length_mm": float or null (open length off the B-rep's free
+         boundary: cracks left), "non_manifold_edges": int,
+     "tjunctions_fixed": int, "degenerate_removed": int,
+     "sew_bound_hit": null or [why sewing was skipped: face count or time bound],
      "unit": file's length unit, "format": "step" | "iges", "material": preset or null,
      "bytes": {"POSITION": int, "NORMAL": int, "indices": int, "json": int, "total": int},
-     "seconds": float, "seconds_by_stage": {"read": s, "mesh": s, "measure": s, "write": s},
+     "seconds": float,
+     "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "write": s},
      "meshes": [per prototype: {"name", "triangles", "instances", "max_deviation_mm",
-                "p99_deviation_mm", "tolerance_mm", "guarantee", "faces", "faces_refined",
-                "faces_over", "faces_unmeasured", "open_edges", "message"}]}
+                "mesh_max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "guarantee",
+                "faces", "faces_refined", "faces_over", "faces_unmeasured",
+                "faces_area_mismatch" (faces whose mesh area is unlike the trimmed face's), "open_edges",
+                "message", "healing": {"sewing_tolerance_mm", "sewn", "sew_seconds",
+                "sew_skipped", "sew_bound_hit", "brep_free_edges_before",
+                "brep_free_length_before_mm", "brep_free_edges", "brep_free_length_mm",
+                "open_edges_before", "open_length_before_mm", "open_edges_after",
+                "open_length_after_mm", "boundary_length_after_mm", "crack_length_after_mm",
+                "non_manifold_before", "non_manifold_after", "tjunctions_fixed",
+                "degenerate_removed", "holes_filled", "merged_points", "refused_merges", "crease_splits",
+                "flipped_triangles", "max_moved_mm", "triangles_changed",
+                "changed_max_deviation_mm", "remeasure_seconds", "weld_seconds"}}]}
   ]
 }"""
 
@@ -66,8 +84,6 @@ def convert_file(source: str, output: str, settings) -> dict:
     from .cad import read_cad
     from .gltf import write_glb
     from .part import Scene
-    from .tessellate import mesh_prototype, shape_diagonal
-    from .weld import edge_stats
 
     t0 = time.perf_counter()
     entry = {"source": source, "output": None, "status": "failed", "error": None,
@@ -77,43 +93,31 @@ def convert_file(source: str, output: str, settings) -> dict:
         t_read = time.perf_counter() - t0
         instances = np.bincount([n.part for n in model.nodes if n.part is not None],
                                 minlength=len(model.prototypes))
+        # Sew every prototype before meshing any: sewing's time bound forks a child, and
+        # a fork is only safe before OCCT's mesher has started its thread pool.
+        t_s = time.perf_counter()
+        sewn = [_sew_prototype(proto, settings.for_part(proto.name), model.max_edge_tolerance_mm)
+                for proto in model.prototypes]
+        t_sew = time.perf_counter() - t_s
         parts, meshes = [], []
-        t_mesh = t_measure = 0.0
-        worst = {"max": 0.0, "p99": 0.0}
-        open_total = nm_total = 0
-        open_len = 0.0
-        tolerance = None
-        for k, proto in enumerate(model.prototypes):
-            part_settings = settings.for_part(proto.name)
-            diag = shape_diagonal(proto.shape)
-            mesh_settings = part_settings.mesh_settings(diag)
-            part, rep = mesh_prototype(proto, mesh_settings, diagonal_mm=diag)
-            tolerance = rep.tolerance_mm if tolerance is None else min(tolerance, rep.tolerance_mm)
-            t_mesh += rep.seconds_mesh
-            t_measure += rep.seconds_measure
-            stats = edge_stats(part.positions, part.triangles, max(diag * 1e-9, 1e-9))
-            open_total += stats.open_edges
-            open_len += stats.open_length_mm
-            nm_total += stats.non_manifold_edges
-            worst["max"] = max(worst["max"], rep.max_deviation_mm)
-            worst["p99"] = max(worst["p99"], rep.p99_deviation_mm)
+        t_mesh = t_measure = t_weld = 0.0
+        for k, (proto, sew_info) in enumerate(zip(model.prototypes, sewn)):
+            part, mesh = _mesh_prototype(sew_info, settings.for_part(proto.name))
+            t_mesh += mesh.pop("_seconds_mesh")
+            t_measure += mesh.pop("_seconds_measure")
+            t_weld += mesh["healing"]["weld_seconds"]
+            mesh["instances"] = int(instances[k])
             parts.append(part)
-            meshes.append({
-                "name": proto.name, "triangles": rep.triangles, "instances": int(instances[k]),
-                "max_deviation_mm": rep.max_deviation_mm, "p99_deviation_mm": rep.p99_deviation_mm,
-                "tolerance_mm": rep.tolerance_mm, "model_tolerance_mm": rep.model_tolerance_mm,
-                "guarantee": rep.guarantee, "faces": rep.faces, "faces_refined": rep.faces_refined,
-                "faces_over": rep.faces_over, "faces_unmeasured": rep.faces_unmeasured,
-                "estimated_triangles": rep.estimated_triangles, "rounds": rep.rounds,
-                "open_edges": stats.open_edges, "message": rep.message,
-            })
+            meshes.append(mesh)
+        tolerance = min((m["tolerance_mm"] for m in meshes), default=None)
+        worst_max = max((m["max_deviation_mm"] for m in meshes), default=0.0)
         provenance = {
             "prep_version": __version__,
             "source": os.path.basename(source),
             "unit": model.unit,
             "tolerance_mm": tolerance,
             "angle_deg": settings.angle_deg,
-            "max_deviation_mm": worst["max"],
+            "max_deviation_mm": worst_max,
             "material": settings.material,
         }
         scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance)
@@ -122,16 +126,36 @@ def convert_file(source: str, output: str, settings) -> dict:
         t_write = time.perf_counter() - t_w
         statuses = [m["guarantee"] for m in meshes]
         order = ["budget_triangles", "budget_time", "rounds", "stalled", "model_tolerance", "off", "met"]
+        heal = [m["healing"] for m in meshes]
+
+        def total(key):
+            vals = [h[key] for h in heal if h[key] is not None]
+            return sum(vals) if vals else None
+
         entry.update({
             "output": output, "status": "ok", "format": model.format, "unit": model.unit,
             "triangles": int(sum(p.n_triangles for p in parts)),
             "triangles_drawn": int(sum(p.n_triangles * int(n) for p, n in zip(parts, instances))),
-            "max_deviation_mm": worst["max"], "p99_deviation_mm": worst["p99"],
-            "tolerance_mm": tolerance, "model_tolerance_mm": model.max_edge_tolerance_mm,
+            "max_deviation_mm": worst_max,
+            "p99_deviation_mm": max((m["p99_deviation_mm"] for m in meshes), default=0.0),
+            # Sewing widens the tolerance of the edges it joins to cover their gap: the
+            # sewn model's own tolerance is then what the mesh can be held to.
+            "model_tolerance_mm": max([model.max_edge_tolerance_mm]
+                                      + [m["model_tolerance_mm"] for m in meshes
+                                         if m["model_tolerance_mm"] > m["tolerance_mm"]]),
+            "tolerance_mm": tolerance,
             "guarantee": next((s for s in order if s in statuses), "met"),
-            "open_edges": open_total, "open_edge_length_mm": open_len,
-            "non_manifold_edges": nm_total, "bytes": sizes,
-            "seconds_by_stage": {"read": t_read, "mesh": t_mesh, "measure": t_measure, "write": t_write},
+            "open_edges": int(total("open_edges_after")), "open_edge_length_mm": float(total("open_length_after_mm")),
+            "open_edges_before": int(total("open_edges_before")),
+            "open_edge_length_before_mm": float(total("open_length_before_mm")),
+            "crack_length_mm": total("crack_length_after_mm"),
+            "non_manifold_edges": int(total("non_manifold_after")),
+            "tjunctions_fixed": int(total("tjunctions_fixed")),
+            "degenerate_removed": int(total("degenerate_removed")),
+            "sew_bound_hit": sorted({h["sew_skipped"] for h in heal if h["sew_bound_hit"]}) or None,
+            "bytes": sizes,
+            "seconds_by_stage": {"read": t_read, "sew": t_sew, "mesh": t_mesh, "measure": t_measure,
+                                 "weld": t_weld, "write": t_write},
             "meshes": meshes,
         })
     except PrepError as err:
@@ -146,8 +170,112 @@ def convert_file(source: str, output: str, settings) -> dict:
     return entry
 
 
+def _sew_prototype(proto, part_settings, file_tolerance_mm: float) -> dict:
+    """Sew one prototype's faces (when its settings ask for it). Returns {"proto": the
+    prototype to mesh, "sewn": the SewResult or None, "tolerance_mm": the healing
+    tolerance, "diagonal_mm": the loose bounding-box diagonal}."""
+    from .heal import default_sewing_tolerance, prototype_with_shape, sew
+    from .tessellate import shape_diagonal
+
+    diag = shape_diagonal(proto.shape)
+    tol = part_settings.sewing_tolerance_mm
+    if tol is None:
+        tol = default_sewing_tolerance(diag, file_tolerance_mm)
+    info = {"proto": proto, "sewn": None, "tolerance_mm": float(tol), "diagonal_mm": diag}
+    if part_settings.sew and proto.faces:
+        result = sew(proto.shape, tolerance_mm=tol, max_faces=part_settings.sew_max_faces,
+                     max_seconds=part_settings.sew_max_seconds)
+        info["sewn"] = result
+        info["proto"] = prototype_with_shape(proto, result)
+    return info
+
+
+def _mesh_prototype(sew_info: dict, part_settings):
+    """Mesh, measure and heal one (sewn) prototype. Returns (Part, the report's mesh
+    entry with "_seconds_mesh" and "_seconds_measure" for the caller to pop)."""
+    from .heal import REASON_NO_FREE_EDGES, free_edge_points
+    from .tessellate import mesh_prototype, remeasure_changed
+    from .weld import edge_stats, heal_mesh
+
+    proto, sr, tol = sew_info["proto"], sew_info["sewn"], sew_info["tolerance_mm"]
+    diag = sew_info["diagonal_mm"]  # sewing moves edges by at most the tolerance
+    part, rep = mesh_prototype(proto, part_settings.mesh_settings(diag), diagonal_mm=diag)
+    healing = {
+        "sewing_tolerance_mm": tol, "sewn": sr is not None and sr.skipped_reason is None,
+        "sew_seconds": sr.seconds if sr else 0.0, "sew_skipped": sr.skipped_reason if sr else "sew off",
+        "sew_bound_hit": bool(sr is not None and sr.bound_hit),
+        "brep_free_edges_before": sr.free_edges_in if sr else None,
+        "brep_free_length_before_mm": sr.free_boundary_length_in_mm if sr else None,
+        "brep_free_edges": sr.free_edges if sr else None,
+        "brep_free_length_mm": sr.free_boundary_length_mm if sr else None,
+        "weld_seconds": 0.0,
+    }
+    healed_dev = 0.0
+    if part_settings.weld:
+        # The sewn B-rep's free edges are its true boundary, which healing leaves open. An
+        # unsewn B-rep (sewing off, failed or over a bound) calls every patch edge free,
+        # so it cannot tell cracks from boundary: then every open edge is a candidate.
+        trusted = sr is not None and sr.skipped_reason in (None, REASON_NO_FREE_EDGES)
+        points = free_edge_points(sr.shape, tol / 2) if trusted else None
+        unhealed = part
+        # Thin holes and cracks up to the chord tolerance wide are closed too: the chord
+        # error already lets the mesh stand that far off the surface, and the changed
+        # triangles are measured again below.
+        part, w = heal_mesh(part, tolerance_mm=tol, crease_deg=part_settings.crease_deg,
+                            boundary_points=points, fill_width_mm=rep.tolerance_mm)
+        t_m = time.perf_counter()
+        healed_dev, changed = remeasure_changed(proto.faces, unhealed, part)
+        healing["remeasure_seconds"] = time.perf_counter() - t_m
+        healing.update({
+            "open_edges_before": w.open_edges_before, "open_length_before_mm": w.open_length_before_mm,
+            "open_edges_after": w.open_edges_after, "open_length_after_mm": w.open_length_after_mm,
+            "boundary_length_after_mm": w.boundary_length_after_mm,
+            "crack_length_after_mm": w.crack_length_after_mm,
+            "non_manifold_before": w.non_manifold_before, "non_manifold_after": w.non_manifold_after,
+            "tjunctions_fixed": w.tjunctions_fixed, "degenerate_removed": w.degenerate_removed,
+            "holes_filled": w.holes_filled,
+            "merged_points": w.merged_points, "refused_merges": w.refused_merges,
+            "crease_splits": w.crease_splits, "flipped_triangles": w.flipped_triangles,
+            "max_moved_mm": w.max_moved_mm, "weld_seconds": w.seconds,
+            "triangles_changed": changed, "changed_max_deviation_mm": healed_dev,
+        })
+    else:
+        stats = edge_stats(part.positions, part.triangles, max(diag * 1e-9, 1e-9))
+        healing.update({
+            "open_edges_before": stats.open_edges, "open_length_before_mm": stats.open_length_mm,
+            "open_edges_after": stats.open_edges, "open_length_after_mm": stats.open_length_mm,
+            "boundary_length_after_mm": None, "crack_length_after_mm": None,
+            "non_manifold_before": stats.non_manifold_edges, "non_manifold_after": stats.non_manifold_edges,
+            "tjunctions_fixed": 0, "degenerate_removed": 0, "holes_filled": 0, "merged_points": 0,
+            "refused_merges": 0,
+            "crease_splits": 0, "flipped_triangles": 0, "max_moved_mm": 0.0,
+            "triangles_changed": 0, "changed_max_deviation_mm": 0.0, "remeasure_seconds": 0.0,
+        })
+    # The triangles healing changed were measured again (remeasure_changed); the others
+    # keep their samples. The max over both is what the written mesh holds (the samples of
+    # triangles healing replaced stay in, which can only overstate it).
+    max_dev = max(rep.max_deviation_mm, healed_dev)
+    mesh = {
+        "name": proto.name, "triangles": part.n_triangles,
+        "max_deviation_mm": max_dev, "mesh_max_deviation_mm": rep.max_deviation_mm,
+        "p99_deviation_mm": rep.p99_deviation_mm,
+        "tolerance_mm": rep.tolerance_mm, "model_tolerance_mm": rep.model_tolerance_mm,
+        "guarantee": rep.guarantee, "faces": rep.faces, "faces_refined": rep.faces_refined,
+        "faces_over": rep.faces_over, "faces_unmeasured": rep.faces_unmeasured,
+        "faces_area_mismatch": rep.faces_area_mismatch,
+        "estimated_triangles": rep.estimated_triangles, "rounds": rep.rounds,
+        "open_edges": healing["open_edges_after"], "message": rep.message, "healing": healing,
+        "_seconds_mesh": rep.seconds_mesh,
+        "_seconds_measure": rep.seconds_measure + healing["remeasure_seconds"],
+    }
+    return part, mesh
+
+
 def _worker(conn) -> None:
     """Worker process: convert the files it is sent until it gets None."""
+    # Its own process group, so that killing the worker also kills the sewing child it
+    # may have forked (prep.heal.sew's time bound), which would otherwise run on.
+    os.setpgrp()
     while True:
         task = conn.recv()
         if task is None:
@@ -168,7 +296,9 @@ class _Slot:
     def start(self, task) -> None:
         if self.proc is None or not self.proc.is_alive():
             parent, child = self.ctx.Pipe()
-            self.proc = self.ctx.Process(target=_worker, args=(child,), daemon=True)
+            # Not a daemon: a daemonic process may not fork the sewing child. run_batch
+            # stops every worker in its `finally`, so none outlives the batch.
+            self.proc = self.ctx.Process(target=_worker, args=(child,), daemon=False)
             self.proc.start()
             child.close()
             self.conn = parent
@@ -178,6 +308,10 @@ class _Slot:
 
     def kill(self) -> None:
         if self.proc is not None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)  # the worker and its children
+            except (ProcessLookupError, PermissionError):
+                pass  # the group is gone already (or was never made: died at start)
             self.proc.kill()
             self.proc.join()
         self.proc = self.conn = self.task = None

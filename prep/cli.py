@@ -35,6 +35,13 @@ def _tessellation_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-triangles", type=int, metavar="N", help="triangle budget per part")
     p.add_argument("--no-guarantee", action="store_true",
                    help="measure the deviation but do not refine faces over the tolerance")
+    p.add_argument("--sewing-tolerance", type=float, metavar="MM",
+                   help="sewing and crack-closing tolerance, mm (default: derived per part)")
+    p.add_argument("--no-sew", action="store_true", help="mesh the faces as they are, unsewn")
+    p.add_argument("--no-weld", action="store_true",
+                   help="leave the mesh unwelded (no T-junction zipping or vertex merging)")
+    p.add_argument("--crease", type=float, metavar="DEG",
+                   help="split vertex normals where faces meet at more than DEG degrees")
     p.add_argument("--material", metavar="PRESET", help="give every part this material preset")
     p.add_argument("--jobs", "-j", type=int, metavar="N", help="worker processes")
     p.add_argument("--part-timeout", type=float, metavar="S",
@@ -67,7 +74,8 @@ def build_parser() -> argparse.ArgumentParser:
 _FLAG_NAMES = {"chord_tolerance_mm": "--tolerance", "chord_tolerance_rel": "--tolerance-rel",
                "angle_deg": "--angle", "max_edge_length_mm": "--max-edge",
                "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material",
-               "part_timeout_s": "--part-timeout"}
+               "part_timeout_s": "--part-timeout", "sewing_tolerance_mm": "--sewing-tolerance",
+               "crease_deg": "--crease"}
 
 
 def _cli_flags(args) -> dict:
@@ -81,6 +89,10 @@ def _cli_flags(args) -> dict:
         "material": args.material,
         "jobs": args.jobs,
         "part_timeout_s": args.part_timeout,
+        "sew": False if args.no_sew else None,
+        "sewing_tolerance_mm": args.sewing_tolerance,
+        "weld": False if args.no_weld else None,
+        "crease_deg": args.crease,
     }
 
 
@@ -161,7 +173,8 @@ def _convert(files, out_dir: Path, settings, *, quiet: bool) -> int:
 
 
 def summary_table(report: dict) -> str:
-    rows = [("file", "status", "triangles", "max dev mm", "p99 mm", "open edges", "seconds")]
+    rows = [("file", "status", "triangles", "max dev mm", "p99 mm", "open edges", "open mm",
+             "seconds")]
     for p in report["parts"]:
         ok = p["status"] == "ok"
         rows.append((
@@ -171,10 +184,11 @@ def summary_table(report: dict) -> str:
             f"{p['max_deviation_mm']:.4f}" if ok else "-",
             f"{p['p99_deviation_mm']:.4f}" if ok else "-",
             str(p["open_edges"]) if ok else "-",
+            f"{p['open_edge_length_mm']:.1f}" if ok else "-",
             f"{p['seconds']:.1f}" if p.get("seconds") is not None else "-",
         ))
     t = report["totals"]
-    rows.append(("total", f"{t['ok']} ok, {t['failed']} failed", f"{t['triangles']:,}", "", "", "",
+    rows.append(("total", f"{t['ok']} ok, {t['failed']} failed", f"{t['triangles']:,}", "", "", "", "",
                  f"{t['seconds']:.1f}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))

@@ -33,9 +33,17 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
       max_triangles: 5000000     # per part, > 0
       max_seconds: 300           # per part, > 0
       mesh_algo: delabella       # delabella | watson
+    healing:
+      sew: true                  # sew coincident B-rep edges with OCCT before meshing
+      sewing_tolerance_mm: null  # > 0, or null: derived per part (prep.heal)
+      sew_max_faces: 20000       # parts with more faces are meshed unsewn (reported)
+      sew_max_seconds: 120       # sewing time bound per part, s (reported when hit)
+      weld: true                 # zip T-junctions and gaps, weld vertices after meshing
+      crease_deg: 30             # normals of faces meeting at more than this stay split
     overrides:                   # per part name; the first match wins
       - match: "rim*"            # fnmatch glob, case-insensitive, or a list of globs
-        chord_tolerance_mm: 0.05 # any tessellation key except mesh_algo
+        chord_tolerance_mm: 0.05 # any tessellation key except mesh_algo, and
+                                 # sew, sewing_tolerance_mm, weld, crease_deg
     material: null               # preset name (only recorded for now)
     jobs: 1                      # >= 1
     part_timeout_s: 900          # per input file, s: a worker running longer is killed
@@ -81,9 +89,12 @@ MESH_ALGOS = ("delabella", "watson")  # the keys of prep.tessellate._ALGOS (a te
 
 # The fields an override may set: the ones that change how one part is meshed. The mesher
 # and the run-wide keys stay the same for every part of a run.
-OVERRIDE_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg",
-                   "max_edge_length_mm", "guarantee", "max_triangles", "max_seconds")
-TESSELLATION_KEYS = OVERRIDE_FIELDS + ("mesh_algo",)
+TESSELLATION_OVERRIDES = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg",
+                          "max_edge_length_mm", "guarantee", "max_triangles", "max_seconds")
+HEALING_OVERRIDES = ("sew", "sewing_tolerance_mm", "weld", "crease_deg")
+OVERRIDE_FIELDS = TESSELLATION_OVERRIDES + HEALING_OVERRIDES
+TESSELLATION_KEYS = TESSELLATION_OVERRIDES + ("mesh_algo",)
+HEALING_KEYS = HEALING_OVERRIDES + ("sew_max_faces", "sew_max_seconds")
 TOP_SETTING_KEYS = ("overrides", "material", "jobs", "part_timeout_s", "name_codepage", "validate_gltf")
 _TOLERANCES = ("chord_tolerance_mm", "chord_tolerance_rel")
 
@@ -204,6 +215,12 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "max_triangles": lambda v: _count(v, 1),
     "max_seconds": lambda v: _number(v, 0, math.inf, high_open=True),
     "mesh_algo": lambda v: _choice(v, MESH_ALGOS, "mesher"),
+    "sew": _flag,
+    "sewing_tolerance_mm": lambda v: _number(v, 0, math.inf, high_open=True, nullable=True),
+    "sew_max_faces": lambda v: _count(v, 1),
+    "sew_max_seconds": lambda v: _number(v, 0, math.inf, high_open=True),
+    "weld": _flag,
+    "crease_deg": lambda v: _number(v, 0, 180, low_open=False),
     "material": _material,
     "jobs": lambda v: _count(v, 1),
     "part_timeout_s": lambda v: _number(v, 0, math.inf, high_open=True),
@@ -211,7 +228,7 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "validate_gltf": _flag,
 }
 _FLOAT_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm",
-                 "max_seconds", "part_timeout_s")
+                 "max_seconds", "part_timeout_s", "sewing_tolerance_mm", "sew_max_seconds", "crease_deg")
 
 
 def _did_you_mean(word: str, known: Iterable[str]) -> str:
@@ -244,7 +261,7 @@ def _check_fields(values: dict[str, object], prefix: str) -> dict[str, object]:
 
 @dataclass(frozen=True)
 class Override:
-    """Tessellation fields for the parts whose name matches a glob.
+    """Tessellation and healing fields for the parts whose name matches a glob.
 
     Attributes:
         match: fnmatch glob (* ? [seq]) matched case-insensitively against the whole part
@@ -292,6 +309,19 @@ class Settings:
         max_triangles: triangle budget per part, > 0.
         max_seconds: refinement time budget per part, s, > 0.
         mesh_algo: OCCT 2D mesher, "delabella" or "watson".
+        sew: sew the B-rep's faces with OCCT before meshing, so faces whose edges
+            coincide within the sewing tolerance share one edge (and one edge mesh).
+        sewing_tolerance_mm: the sewing and crack-closing tolerance, mm, > 0; None derives
+            it per part from its size and the file's tolerance
+            (`prep.heal.default_sewing_tolerance`).
+        sew_max_faces: parts with more faces are not sewn (sewing time grows faster than
+            the face count); the report says so.
+        sew_max_seconds: wall-clock bound on one part's sewing, s; a part that hits it is
+            meshed unsewn and the report says so.
+        weld: heal the mesh after meshing: zip T-junctions and gaps within the sewing
+            tolerance and merge coincident vertices (`prep.weld.heal_mesh`).
+        crease_deg: vertex normals of two faces meeting at a point are kept apart where
+            they differ by more than this, degrees, [0, 180]; shared (smooth) below.
         material: material preset name; only recorded for now.
         jobs: parts converted in parallel, >= 1.
         part_timeout_s: wall-clock limit per input file, s, > 0: a file whose worker runs
@@ -313,6 +343,12 @@ class Settings:
     max_triangles: int = 5_000_000
     max_seconds: float = 300.0
     mesh_algo: str = "delabella"
+    sew: bool = True
+    sewing_tolerance_mm: float | None = None
+    sew_max_faces: int = 20_000
+    sew_max_seconds: float = 120.0
+    weld: bool = True
+    crease_deg: float = 30.0
     material: str | None = None
     jobs: int = 1
     part_timeout_s: float = 900.0
@@ -610,6 +646,8 @@ def _read(path: str | os.PathLike) -> tuple[_Doc, dict[str, tuple[Node, Node, bo
 
 _IN_TESSELLATION = "goes under 'tessellation:' (or in a profile)"
 _TOP_LEVEL = "is a top-level key, not a tessellation one"
+_IN_HEALING = "goes under 'healing:' (or in a profile)"
+_TOP_LEVEL_NOT_HEALING = "is a top-level key, not a healing one"
 
 
 def _settings_mapping(doc: _Doc, entries, keypath: str, allowed: tuple[str, ...],
@@ -682,8 +720,15 @@ def _build_settings(doc: _Doc, top, profile: str | None, allowed_top: tuple[str,
         kn, vn, _ = top["tessellation"]
         entries = doc.entries(vn, "tessellation")
         base = _layer({}, _settings_mapping(doc, entries, "tessellation", TESSELLATION_KEYS,
-                                            {k: _TOP_LEVEL for k in TOP_SETTING_KEYS}))
+                                            {k: _TOP_LEVEL for k in TOP_SETTING_KEYS}
+                                            | {k: _IN_HEALING for k in HEALING_KEYS}))
     run_wide = {k: v for k, v in top.items() if k in TOP_SETTING_KEYS}
+    if "healing" in top:
+        kn, vn, _ = top["healing"]
+        entries = doc.entries(vn, "healing")
+        base = _layer(base, _settings_mapping(doc, entries, "healing", HEALING_KEYS,
+                                              {k: _TOP_LEVEL_NOT_HEALING for k in TOP_SETTING_KEYS}
+                                              | {k: _IN_TESSELLATION for k in TESSELLATION_KEYS}))
     base = _layer(base, _settings_mapping(doc, run_wide, "", TOP_SETTING_KEYS, {}))
 
     profiles: dict[str, dict[str, object]] = {}
@@ -693,7 +738,7 @@ def _build_settings(doc: _Doc, top, profile: str | None, allowed_top: tuple[str,
         for name, (pk, pv, _) in doc.entries(vn, "profiles").items():
             path = _join("profiles", name)
             profiles[name] = _settings_mapping(doc, doc.entries(pv, path), path,
-                                               TESSELLATION_KEYS + TOP_SETTING_KEYS, {})
+                                               TESSELLATION_KEYS + HEALING_KEYS + TOP_SETTING_KEYS, {})
     chosen = None
     if "profile" in top:
         pk, pv, _ = top["profile"]
@@ -738,9 +783,9 @@ def load_settings(path: str | os.PathLike, *, profile: str | None = None) -> Set
     `profile:`. Raises ConfigError."""
     doc, top, _ = _read(path)
     job_hint = "belongs in a job file (load_job); this file is read as settings only"
-    elsewhere = {k: _IN_TESSELLATION for k in TESSELLATION_KEYS}
+    elsewhere = {k: _IN_TESSELLATION for k in TESSELLATION_KEYS} | {k: _IN_HEALING for k in HEALING_KEYS}
     elsewhere.update(inputs=job_hint, output=job_hint)
-    settings, _ = _build_settings(doc, top, profile, ("tessellation", "profile", "profiles")
+    settings, _ = _build_settings(doc, top, profile, ("tessellation", "healing", "profile", "profiles")
                                   + TOP_SETTING_KEYS, elsewhere)
     return settings
 
@@ -750,9 +795,9 @@ def load_job(path: str | os.PathLike, *, profile: str | None = None) -> Job:
     exist (a glob must match something). `profile` (e.g. from --profile) wins over the
     file's `profile:`. Raises ConfigError, before any work."""
     doc, top, root = _read(path)
-    elsewhere = {k: _IN_TESSELLATION for k in TESSELLATION_KEYS}
+    elsewhere = {k: _IN_TESSELLATION for k in TESSELLATION_KEYS} | {k: _IN_HEALING for k in HEALING_KEYS}
     settings, chosen = _build_settings(doc, top, profile, ("inputs", "output", "tessellation",
-                                       "profile", "profiles") + TOP_SETTING_KEYS, elsewhere)
+                                       "healing", "profile", "profiles") + TOP_SETTING_KEYS, elsewhere)
     base = os.path.dirname(os.path.abspath(path))
     for key in ("inputs", "output"):
         if key not in top:

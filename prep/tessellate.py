@@ -25,10 +25,12 @@ import numpy as np
 
 from OCP.BRep import BRep_Builder, BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Surface
+from OCP.BRepGProp import BRepGProp
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.BRepTools import BRepTools
 from OCP.GeomAbs import GeomAbs_SurfaceType as ST
 from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec
+from OCP.GProp import GProp_GProps
 from OCP.IMeshTools import (IMeshTools_MeshAlgoType_Delabella, IMeshTools_MeshAlgoType_Watson,
                             IMeshTools_Parameters)
 from OCP.ShapeAnalysis import ShapeAnalysis_Surface
@@ -102,6 +104,7 @@ class MeshReport:
     faces_over: int
     faces_refined: int
     faces_unmeshed: int
+    faces_area_mismatch: int
     faces_unmeasured: int
     rounds: int
     estimated_triangles: int
@@ -126,7 +129,7 @@ class _FaceMesh:
         return np.concatenate([self.cent_err, self.edge_err])
 
 
-def _params(deflection: float, angle_rad: float, algo: str) -> IMeshTools_Parameters:
+def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = True) -> IMeshTools_Parameters:
     p = IMeshTools_Parameters()
     p.Deflection = deflection
     p.DeflectionInterior = deflection
@@ -134,7 +137,7 @@ def _params(deflection: float, angle_rad: float, algo: str) -> IMeshTools_Parame
     p.AngleInterior = angle_rad
     p.MeshAlgo = _ALGOS[algo]
     p.Relative = False
-    p.InParallel = True
+    p.InParallel = parallel
     # Tiny parts (0.8 mm at 1 um) need segments far below OCCT's default minimum size.
     p.MinSize = max(deflection * 0.01, 1e-7)
     p.ControlSurfaceDeflection = True
@@ -150,9 +153,9 @@ def _compound(faces) -> TopoDS_Compound:
     return comp
 
 
-def _run_mesher(shape, deflection, angle_rad, algo) -> None:
+def _run_mesher(shape, deflection, angle_rad, algo, parallel: bool = True) -> None:
     try:
-        mesher = BRepMesh_IncrementalMesh(shape, _params(deflection, angle_rad, algo))
+        mesher = BRepMesh_IncrementalMesh(shape, _params(deflection, angle_rad, algo, parallel))
     except Exception as err:  # Standard_Failure from inside BRepMesh
         raise TessellationError(f"OCCT mesher failed ({err})") from err
     if not mesher.IsDone():
@@ -377,6 +380,58 @@ def distances(face, pts: np.ndarray, uvs: np.ndarray) -> np.ndarray | None:
     return out
 
 
+def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
+    """Measure the triangles of `after` (a healed copy of `before`) that healing changed,
+    against their faces' exact surfaces. Returns (max deviation mm over their centroid and
+    edge-midpoint samples, number of changed triangles).
+
+    A triangle of face f is unchanged when face f had, before, a triangle whose corners
+    are, bit for bit, its corners: welding at the coincidence distance and renumbering
+    keep coordinates exactly. Every other triangle (a corner moved by a crack weld, a vertex
+    zipped in from the neighbouring face) is sampled afresh, with (u, v) guesses from the
+    nearest vertex face f had before. `faces` are the prototype's faces, indexed like
+    `triangle_face`. Why not a bound (measured + most moved): a T-junction vertex moves
+    its triangle onto the exact edge, closer to the surface, and the bound would fail
+    parts whose mesh in fact holds.
+    """
+    from scipy.spatial import cKDTree
+
+    if len(after.triangles) == 0:
+        return 0.0, 0
+    old = np.column_stack([before.vertex_face.astype(np.float64), before.positions])
+    corners = after.triangles.reshape(-1)
+    new = np.column_stack([np.repeat(after.triangle_face, 3).astype(np.float64), after.positions[corners]])
+    rows = np.ascontiguousarray(np.concatenate([old, new])).view(np.dtype((np.void, 32))).ravel()
+    _, inverse = np.unique(rows, return_inverse=True)
+    known = np.zeros(inverse.max() + 1, dtype=bool)
+    known[inverse[: len(old)]] = True
+    ids_new = inverse[len(old):].reshape(-1, 3)
+    changed = ~known[ids_new].all(axis=1)
+    # Corners all known is not enough: a hole fill joins known vertices into a new
+    # triangle. Compare the triangles themselves (face and corner ids, in any order).
+    ids_old = inverse[: len(old)][before.triangles]
+    keys_old = np.column_stack([before.triangle_face, np.sort(ids_old, axis=1)]).astype(np.int64)
+    keys_new = np.column_stack([after.triangle_face, np.sort(ids_new, axis=1)]).astype(np.int64)
+    rows = np.ascontiguousarray(np.concatenate([keys_old, keys_new])).view(np.dtype((np.void, 32))).ravel()
+    _, tinv = np.unique(rows, return_inverse=True)
+    had = np.zeros(tinv.max() + 1, dtype=bool)
+    had[tinv[: len(keys_old)]] = True
+    changed |= ~had[tinv[len(keys_old):]]
+    worst = 0.0
+    for f in np.unique(after.triangle_face[changed]).tolist():
+        mine = before.vertex_face == f
+        if not mine.any():
+            continue
+        t = after.triangles[changed & (after.triangle_face == f)]
+        p = after.positions
+        pts = np.concatenate([p[t].mean(axis=1), 0.5 * (p[t[:, [0, 1, 2]]] + p[t[:, [1, 2, 0]]]).reshape(-1, 3)])
+        _, near = cKDTree(before.positions[mine]).query(pts)
+        d = distances(faces[f], pts, before.surface_uv[mine][near])
+        if d is not None and len(d):
+            worst = max(worst, float(d.max()))
+    return worst, int(changed.sum())
+
+
 def measure(face, fm: _FaceMesh, old: _FaceMesh | None = None, kept: np.ndarray | None = None) -> bool:
     """Fill fm's centroid and edge-midpoint errors, where the chord error of a flat
     triangle over a curved surface peaks. With `old` and `kept` (triangles carried over
@@ -566,13 +621,15 @@ def shape_diagonal(shape) -> float:
     OCCT's geometric box can be far too loose (a 0.3 m motor part measured 137 m: surface
     bounds, not trimmed faces), and the exact one (AddOptimal) takes seconds on tori. So
     mesh coarsely and box the triangulation, tightening once more if the box shrank a lot.
+    The coarse mesh runs on one thread: callers may fork afterwards (`prep.heal.sew`), and
+    a fork is only safe before OCCT's thread pool exists.
     """
     diag = _box_diagonal(shape, False)
     for _ in range(3):
         if diag <= 0:
             return 0.0
         BRepTools.Clean_s(shape)
-        _run_mesher(shape, diag * 0.005, 0.5, "delabella")
+        _run_mesher(shape, diag * 0.005, 0.5, "delabella", parallel=False)
         tight = _box_diagonal(shape, True)
         BRepTools.Clean_s(shape)
         if tight > 0.5 * diag:
@@ -697,6 +754,15 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     unmeshed = sum(1 for m in meshes if m is None)
     if unmeshed:
         message = (message + "; " if message else "") + f"{unmeshed} faces could not be meshed"
+    t0 = time.perf_counter()
+    area_off = _area_mismatch(faces, meshes, tol)
+    t_measure += time.perf_counter() - t0
+    if area_off:
+        worst = max(area_off, key=lambda r: abs(r[1] - r[2]) / max(r[2], 1e-300))
+        message = ((message + "; " if message else "")
+                   + f"{len(area_off)} faces meshed over an area unlike their trimmed B-rep face "
+                   f"(worst: face {worst[0]}, mesh {worst[1]:.4g} mm2 against {worst[2]:.4g} mm2): "
+                   "OCCT ignored part of the trimming (e.g. an inner wire touching the outer one)")
     report = MeshReport(
         triangles=part.n_triangles,
         tolerance_mm=tol,
@@ -708,6 +774,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         faces_over=int(over_mask.sum()),
         faces_refined=len(refined),
         faces_unmeshed=unmeshed,
+        faces_area_mismatch=len(area_off),
         faces_unmeasured=int(n_faces - measured.sum() - unmeshed),
         rounds=rounds,
         estimated_triangles=estimate,
@@ -716,6 +783,49 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         message=message,
     )
     return part, report
+
+
+# A face's mesh area may fall short of its surface area by the chord error (a flat
+# facet is shorter than its arc) and differ by OCCT's integration error; beyond this
+# fraction, the mesh covers another region than the trimmed face.
+AREA_MISMATCH = 0.05
+
+
+def _area_mismatch(faces, meshes, tol: float) -> list[tuple[int, float, float]]:
+    """The faces whose mesh area differs from the B-rep face's area (BRepGProp, over the
+    trimmed face) by more than AREA_MISMATCH of it and more than a chord error's worth
+    along its boundary:
+    [(face index, mesh area, B-rep area)] in mm^2.
+
+    Why: deviation is measured from the mesh to the surface, so a mesh that covers an
+    untrimmed region (measured on ec_turbine-A: a plane face whose round inner wire
+    touches the outer wire at one vertex; both of OCCT's meshers mesh the hole, 1516 mm2
+    against 629 mm2) lies on the surface and measures perfect. Comparing areas catches
+    it; the check costs one surface integral per face."""
+    def limit(area: float) -> float:
+        return max(AREA_MISMATCH * area, 8.0 * tol * math.sqrt(area))
+
+    out = []
+    props = GProp_GProps()
+    for i, (face, m) in enumerate(zip(faces, meshes)):
+        if m is None or not _has_geometry(face) or len(m.tris) == 0:
+            continue
+        p = m.positions[m.tris]
+        mesh_area = 0.5 * float(np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+        # Facets cut corners of a curved boundary: up to about tol times the perimeter,
+        # taken as that of a square of the same area, twice. OCCT's default Gauss rule is
+        # fast but was measured 30% off on a small trimmed B-spline face
+        # (tough_second_order, face 835): a face it flags is integrated again adaptively
+        # (relative precision 1e-4; 5x the cost, so only for suspects).
+        BRepGProp.SurfaceProperties_s(face, props)
+        brep_area = abs(float(props.Mass()))
+        if abs(mesh_area - brep_area) <= limit(brep_area):
+            continue
+        BRepGProp.SurfaceProperties_s(face, props, 1e-4, False)
+        brep_area = abs(float(props.Mass()))
+        if abs(mesh_area - brep_area) > limit(brep_area):
+            out.append((i, mesh_area, brep_area))
+    return out
 
 
 def _check_budget(proto, tol, diag, growth, settings) -> int:

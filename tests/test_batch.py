@@ -146,7 +146,7 @@ def mesh_colors(doc: dict, mesh: int) -> list[tuple[float, ...]]:
     return out
 
 
-def schema_keys() -> tuple[set, set, set, set]:
+def schema_keys() -> tuple[set, set, set, set, set]:
     """Key names REPORT_SCHEMA documents: (top level, totals, part entry, mesh entry)."""
     text = REPORT_SCHEMA
     top_end = text.index('"totals"')
@@ -157,15 +157,18 @@ def schema_keys() -> tuple[set, set, set, set]:
     meshes_at = text.index('"meshes"', parts_start)
     part = set(re.findall(r'"(\w+)":', text[parts_start:meshes_at])) - {"parts"}
     part |= {"meshes"}
-    part -= {"POSITION", "NORMAL", "indices", "json", "total", "read", "mesh", "measure", "write"}
+    part -= {"POSITION", "NORMAL", "indices", "json", "total", "read", "sew", "mesh", "measure",
+             "weld", "write"}
     mesh_src = text[meshes_at: text.index("]", meshes_at)]
-    mesh = set(re.findall(r'"(\w+)"', mesh_src.split("{", 1)[1]))
-    return top, totals, part, mesh
+    mesh_src, healing_src = mesh_src.split("{", 1)[1].split('"healing"', 1)
+    mesh = set(re.findall(r'"(\w+)"', mesh_src)) | {"healing"}
+    healing = set(re.findall(r'"(\w+)"', healing_src))
+    return top, totals, part, mesh, healing
 
 
 def check_report_schema(report: dict) -> None:
     """Every key REPORT_SCHEMA names is present (ok entries: all of them) with its type."""
-    top, totals, part_keys, mesh_keys = schema_keys()
+    top, totals, part_keys, mesh_keys, healing_keys = schema_keys()
     assert {"prep_version", "settings", "totals", "parts"} <= top  # the parser itself works
     assert {"source", "status", "error", "max_deviation_mm", "bytes", "meshes"} <= part_keys
     assert {"name", "triangles", "guarantee", "faces_unmeasured", "message"} <= mesh_keys
@@ -198,7 +201,7 @@ def check_report_schema(report: dict) -> None:
             assert isinstance(p[k], float) and math.isfinite(p[k]) and p[k] >= 0, (k, p[k])
         assert p["p99_deviation_mm"] <= p["max_deviation_mm"]
         assert set(p["bytes"]) >= {"POSITION", "NORMAL", "indices", "json", "total"}
-        assert set(p["seconds_by_stage"]) >= {"read", "mesh", "measure", "write"}
+        assert set(p["seconds_by_stage"]) >= {"read", "sew", "mesh", "measure", "weld", "write"}
         assert os.path.getsize(p["output"]) == p["bytes"]["total"]
         assert p["meshes"], p["source"]
         for m in p["meshes"]:
@@ -206,6 +209,8 @@ def check_report_schema(report: dict) -> None:
             assert not missing, f"{p['source']} mesh {m.get('name')}: missing {sorted(missing)}"
             assert m["guarantee"] in GUARANTEES
             assert m["instances"] >= 1
+            missing = healing_keys - set(m["healing"])
+            assert not missing, f"{p['source']} mesh {m.get('name')} healing: missing {sorted(missing)}"
         assert sum(m["triangles"] for m in p["meshes"]) == p["triangles"]
         assert sum(m["triangles"] * m["instances"] for m in p["meshes"]) == p["triangles_drawn"]
 
@@ -559,5 +564,65 @@ def test_jobs_do_not_change_a_byte(tmp_path):
         for p in r["parts"]:
             p.pop("seconds"), p.pop("seconds_by_stage")
             p["output"] = Path(p["output"]).name
+            for m in p["meshes"]:
+                for k in ("sew_seconds", "weld_seconds", "remeasure_seconds"):
+                    m["healing"].pop(k)
         return r
     assert stable(outs["1"]) == stable(outs["2"])
+
+
+# --------------------------------------------------------------------------- (f) healing
+
+
+def _report(out: Path) -> dict:
+    return json.loads((out / "report.json").read_text(encoding="utf-8"))
+
+
+def test_unsewn_patches_heal_to_their_true_boundary(tmp_path):
+    """sample_cad/patches.igs: 9 loose patches. Plain (--no-sew --no-weld) every patch
+    edge stays open; healed, only the quilt's outer boundary does, within 2% of the free
+    boundary OCCT's sewing reports, and the crack length left is ~0."""
+    src = SAMPLES / "patches.igs"
+    plain, healed = tmp_path / "plain", tmp_path / "healed"
+    assert main(["batch", str(src), "-o", str(plain), "--tolerance", COARSE, "--no-sew", "--no-weld", "-q"]) == 0
+    assert main(["batch", str(src), "-o", str(healed), "--tolerance", COARSE, "-q"]) == 0
+    (a,), (b,) = _report(plain)["parts"], _report(healed)["parts"]
+    check_report_schema(_report(healed))
+    h = b["meshes"][0]["healing"]
+    assert h["sewn"] and not h["sew_bound_hit"] and b["sew_bound_hit"] is None
+    boundary = h["brep_free_length_mm"]
+    assert h["brep_free_length_before_mm"] > 3 * boundary  # every unsewn patch edge
+    # Plain meshing leaves less open than the unsewn B-rep has free edges: where two
+    # patches' edges are discretised alike their nodes coincide and merge.
+    assert a["open_edge_length_mm"] > 1.5 * boundary
+    assert abs(b["open_edge_length_mm"] - boundary) <= 0.02 * boundary, (b["open_edge_length_mm"], boundary)
+    assert b["crack_length_mm"] <= 1e-3 * boundary
+    assert b["non_manifold_edges"] == 0
+    check_deviation(b)
+
+
+def test_sewing_face_bound_is_reported(tmp_path):
+    """A part over sew_max_faces is meshed unsewn, and the report says which bound hit."""
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("healing:\n  sew_max_faces: 3\n", encoding="utf-8")
+    out = tmp_path / "out"
+    assert main(["batch", str(SAMPLES / "patches.igs"), "-o", str(out), "-c", str(cfg),
+                 "--tolerance", COARSE, "-q"]) == 0
+    (p,) = _report(out)["parts"]
+    h = p["meshes"][0]["healing"]
+    assert h["sew_bound_hit"] and not h["sewn"]
+    assert p["sew_bound_hit"] and "max_faces" in p["sew_bound_hit"][0], p["sew_bound_hit"]
+    assert h["brep_free_length_mm"] == h["brep_free_length_before_mm"]
+
+
+def test_closed_parts_weld_closed_with_hard_edges(tmp_path):
+    """The rim is a closed solid: 0 open, 0 non-manifold edges after healing, nothing
+    moved, and its sharp edges keep split normals (crease splits > 0)."""
+    out = tmp_path / "out"
+    assert main(["batch", str(SAMPLES / "rim.step"), "-o", str(out), "--tolerance", COARSE, "-q"]) == 0
+    (p,) = _report(out)["parts"]
+    assert p["open_edges"] == 0 and p["non_manifold_edges"] == 0
+    h = p["meshes"][0]["healing"]
+    assert h["sew_skipped"] == "no free edges" and not h["sew_bound_hit"]
+    assert h["crease_splits"] > 0 and h["flipped_triangles"] == 0
+    assert h["max_moved_mm"] <= 1e-6

@@ -575,3 +575,54 @@ def test_shipped_draft_settings():
     s = load_settings(REPO / "configs" / "draft.yaml")
     assert (s.chord_tolerance_mm, s.chord_tolerance_rel, s.guarantee) == (None, 1e-3, False)
     assert load_settings(REPO / "configs" / "draft.yaml", profile="checked").guarantee is True
+
+
+# --------------------------------------------------------------------------- healing keys
+
+def test_healing_section_and_overrides(tmp_path, cad_dir):
+    p = write(tmp_path, job_text("""
+        healing:
+          sew: false
+          sewing_tolerance_mm: 1e-2
+          sew_max_faces: 500
+          sew_max_seconds: 30
+          weld: true
+          crease_deg: 45
+        overrides:
+          - match: "quilt*"
+            sew: true
+            sewing_tolerance_mm: 0.05
+            crease_deg: 20
+        """))
+    s = load_job(p).settings
+    assert (s.sew, s.sewing_tolerance_mm, s.sew_max_faces, s.sew_max_seconds, s.weld, s.crease_deg) == \
+        (False, 0.01, 500, 30.0, True, 45.0)
+    q = s.for_part("Quilt_7")
+    assert (q.sew, q.sewing_tolerance_mm, q.crease_deg, q.sew_max_faces) == (True, 0.05, 20.0, 500)
+    assert s.for_part("other").sewing_tolerance_mm == 0.01
+    assert Settings().sew and Settings().weld and Settings().sewing_tolerance_mm is None
+
+
+@pytest.mark.parametrize("body, line, message", [
+    ("healing:\n  crease_deg: 200\n", 4, "healing.crease_deg: 200 is out of range [0, 180]"),
+    ("healing:\n  sewing_tolerance_mm: 0\n", 4, "healing.sewing_tolerance_mm: 0 is out of range (0, inf)"),
+    ("healing:\n  sew: yes please\n", 4, "healing.sew: expected true or false"),
+    ("healing:\n  sew_max_faces: 0\n", 4, "healing.sew_max_faces: 0 is out of range [1, inf)"),
+    ("tessellation:\n  crease_deg: 30\n", 4, "goes under 'healing:'"),
+    ("crease_deg: 30\n", 3, "goes under 'healing:'"),
+    ("healing:\n  angle_deg: 30\n", 4, "goes under 'tessellation:'"),
+    ("healing:\n  jobs: 2\n", 4, "is a top-level key, not a healing one"),
+    ("overrides:\n  - match: a*\n    sew_max_seconds: 3\n", 5, "sew_max_seconds"),
+])
+def test_bad_healing_values(tmp_path, cad_dir, body, line, message):
+    p = write(tmp_path, job_text(body))
+    msg = error(load_job, p)
+    assert msg.startswith(f"{p}:{line}:"), msg
+    assert message in msg, msg
+
+
+def test_healing_cli_flags():
+    s = apply_cli(Settings(), sew=False, weld=False, sewing_tolerance_mm=0.02, crease_deg=60)
+    assert (s.sew, s.weld, s.sewing_tolerance_mm, s.crease_deg) == (False, False, 0.02, 60.0)
+    with pytest.raises(ConfigError, match="--crease-deg: -1 is out of range"):
+        apply_cli(Settings(), crease_deg=-1)

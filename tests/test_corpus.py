@@ -276,8 +276,103 @@ def test_valid_breps_mesh_every_face(corpus, rel):
     assert not unmeshed, f"{rel}: {unmeshed}"
 
 
-@pytest.mark.parametrize("rel", WATERTIGHT)
+# OCCT's own mesh of this file (guarantee off, either mesher) has face 13 overlap face 8
+# (2 non-manifold edges) and discretise an edge it shares with face 2 as one 2.05 mm chord
+# against face 2's 8-segment arc that crosses it (0.09 mm either side); re-fanning face
+# 13's sliver triangle over the arc would flip children, so prep leaves 9 edges (4.1 mm)
+# open rather than fold the surface. strict: a fix shows up as XPASS.
+_OCCT_MESH_DEFECT = {"occt/bug32596_abc_0_13.step": "OCCT meshes face 13 over face 8; "
+                     "an S-shaped sliver of 9 edges stays open (see comment)"}
+
+
+@pytest.mark.parametrize("rel", [pytest.param(r, marks=pytest.mark.xfail(reason=_OCCT_MESH_DEFECT[r], strict=True))
+                                 if r in _OCCT_MESH_DEFECT else r for r in WATERTIGHT])
 def test_watertight_breps_give_closed_meshes(corpus, rel):
     """No free B-rep edge in the file: no open edge in the mesh (no crack, no hole)."""
     p = ok_entry(corpus, rel)
     assert p["open_edges"] == 0, (p["open_edges"], round(p["open_edge_length_mm"], 3))
+
+
+# --------------------------------------------------------------------------- healing (issue 3)
+
+CRACK_SUBSET = ("occt/bearing.iges", "occt/hammer.iges", "occt/BIGES.igs", "gmsh/model1.igs",
+                "gmsh/cube1000.igs", "gmsh/sewfaces.step", "occt/trj7_k1-al-214.stp",
+                "occt/ec_turbine-A.stp", "gmsh/component4.step", "occt/trj3_s1-al-214.stp")
+
+
+def _healing(p: dict, key: str) -> float:
+    return float(sum(m["healing"][key] or 0.0 for m in p["meshes"]))
+
+
+@pytest.fixture(scope="session")
+def crack_plain(tmp_path_factory):
+    """The crack subset converted with sewing and welding off: OCCT's plain per-face
+    meshing, vertices merged only where they coincide. {relative path: report entry}."""
+    files = [CORPUS / rel for rel in CRACK_SUBSET]
+    out = tmp_path_factory.mktemp("crack_plain")
+    settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
+                        part_timeout_s=PART_TIMEOUT_S, sew=False, weld=False)
+    report = run_batch(files, out, settings, jobs=JOBS)
+    return {_rel(p["source"]): p for p in report["parts"]}
+
+
+def test_crack_subset_open_length_falls_95_percent(corpus, crack_plain, capsys):
+    """SOURCES.md's crack subset: the open-edge length prep leaves (sewn, healed) against
+    OCCT's plain meshing of the same files at the same tolerance, in total over the
+    subset as the acceptance asks. True boundaries of open shells stay open, so a file
+    that is all true boundary (sewfaces, ec_turbine, component4) does not fall itself."""
+    before = after = 0.0
+    rows = []
+    for rel in CRACK_SUBSET:
+        p, q = ok_entry(corpus, rel), crack_plain[rel]
+        assert q["status"] == "ok", q["error"]
+        before += q["open_edge_length_mm"]
+        after += p["open_edge_length_mm"]
+        rows.append(f"{rel:30s} plain {q['open_edge_length_mm']:10.1f} mm  prep {p['open_edge_length_mm']:8.1f} mm"
+                    f"  true boundary {_healing(p, 'brep_free_length_mm'):8.1f} mm")
+    rows.append(f"{'total':30s} plain {before:10.1f} mm  prep {after:8.1f} mm  "
+                f"({1 - after / before:.1%} less)")
+    with capsys.disabled():
+        print("\n" + "\n".join(rows))
+    assert before > 0
+    assert after <= 0.05 * before, "\n".join(rows)
+
+
+# Both of OCCT's meshers mesh this file's plane face 11 over its round hole (the inner
+# wire touches the outer one at a vertex): the blade (face 10) that stands on the hole's
+# edge then borders no triangles, 105.8 mm of crack no healing can close. prep reports the
+# face (faces_area_mismatch, test below); strict: a fix shows up as XPASS.
+_HOLE_MESHED_OVER = {"occt/ec_turbine-A.stp": "OCCT meshes plane face 11 over its inner wire; "
+                     "105.8 mm of face 10's edge has no partner"}
+
+
+@pytest.mark.parametrize("rel", [pytest.param(r, marks=pytest.mark.xfail(reason=_HOLE_MESHED_OVER[r], strict=True))
+                                 if r in _HOLE_MESHED_OVER else r for r in CRACK_SUBSET])
+def test_crack_subset_cracks_left_are_small(corpus, crack_plain, rel):
+    """Per file, what stays open off the sewn B-rep's true free boundary (cracks) is at
+    most 5% of what plain meshing left open, and the measured deviation still holds."""
+    p, q = ok_entry(corpus, rel), crack_plain[rel]
+    assert p["crack_length_mm"] is not None
+    assert p["crack_length_mm"] <= 0.05 * q["open_edge_length_mm"] + 1e-6, \
+        (p["crack_length_mm"], q["open_edge_length_mm"])
+    if p["guarantee"] in ("met", "model_tolerance"):
+        assert p["max_deviation_mm"] <= bound_mm(p), (p["max_deviation_mm"], bound_mm(p))
+
+
+def test_healing_never_flips(corpus):
+    flipped = {rel: sum(m["healing"]["flipped_triangles"] for m in p["meshes"])
+               for rel, p in corpus["entries"].items() if p["status"] == "ok"}
+    assert not {k: v for k, v in flipped.items() if v}, flipped
+
+
+def test_meshes_over_untrimmed_regions_are_reported(corpus):
+    """A face whose mesh covers another region than its trimmed face measures perfect
+    against its surface; prep compares areas and says so. The one known case is flagged,
+    and no valid B-rep of the corpus is flagged falsely."""
+    flagged = {rel: sum(m["faces_area_mismatch"] for m in p["meshes"])
+               for rel, p in corpus["entries"].items() if p["status"] == "ok"}
+    assert flagged["occt/ec_turbine-A.stp"] >= 1
+    msg = " ".join(m["message"] for m in corpus["entries"]["occt/ec_turbine-A.stp"]["meshes"])
+    assert "area unlike their trimmed B-rep face" in msg, msg
+    false = {rel: n for rel, n in flagged.items() if n and rel in VALID and rel not in _HOLE_MESHED_OVER}
+    assert not false, false

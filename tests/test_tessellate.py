@@ -483,3 +483,27 @@ def test_max_edge_length(tmp_path):
     assert report.max_deviation_mm <= allowed(report, tol)
     assert_finite(part)
     check_independently(proto, part, report, tol)
+
+
+# --------------------------------------------------------------------------- area check
+
+def test_area_check_flags_a_mesh_over_a_hole():
+    """`_area_mismatch` compares each face's mesh area with its trimmed B-rep area. A
+    40 x 40 mm plate face with a 30 mm hole, given the mesh of the same plate without the
+    hole (what OCCT writes when it ignores an inner wire), is flagged with both areas; its
+    own mesh, and a curved face's own mesh at a coarse tolerance, are not."""
+    from prep import tessellate as ts
+
+    holed = cq.Workplane().rect(40, 40).circle(15).extrude(2).faces(">Z").val().wrapped
+    plain = cq.Workplane().rect(40, 40).extrude(2).faces(">Z").val().wrapped
+    cyl = cq.Workplane().cylinder(30, 10).faces("not(|Z)").val().wrapped  # the mantle
+    meshes = {}
+    for name, face in (("holed", holed), ("plain", plain), ("cyl", cyl)):
+        BRepTools.Clean_s(face)
+        ts._run_mesher(face, 0.5, math.radians(30), "delabella")
+        meshes[name] = ts._extract_face(face)
+    hole_area = 40 * 40 - math.pi * 15 ** 2
+    (hit,) = ts._area_mismatch([holed], [meshes["plain"]], 0.5)
+    assert hit[0] == 0 and hit[1] == pytest.approx(1600, rel=1e-9) and hit[2] == pytest.approx(hole_area, rel=1e-4)
+    assert ts._area_mismatch([holed], [meshes["holed"]], 0.5) == []
+    assert ts._area_mismatch([cyl], [meshes["cyl"]], 0.5) == []
