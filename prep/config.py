@@ -40,11 +40,19 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
       sew_max_seconds: 120       # sewing time bound per part, s (reported when hit)
       weld: true                 # zip T-junctions and gaps, weld vertices after meshing
       crease_deg: 30             # normals of faces meeting at more than this stay split
+    uv:                          # only for parts whose material samples a texture
+      uv_mode: atlas             # atlas (xatlas) | surface (face (u, v) by arc length)
+      tangent_source: null       # null: the material's | atlas | surface_u | surface_v | axis
+      mm_per_repeat: 100         # texel density of the whole scene: mm per texture repeat
+      atlas_resolution: 1024     # xatlas packing, texels (>= 16)
+      atlas_padding: 2           # texels between charts
+      uv_max_seconds: 60         # xatlas bound per part; past it, surface UVs (reported)
     overrides:                   # per part name; the first match wins
       - match: "rim*"            # fnmatch glob, case-insensitive, or a list of globs
         chord_tolerance_mm: 0.05 # any tessellation key except mesh_algo, and
-                                 # sew, sewing_tolerance_mm, weld, crease_deg
-    material: null               # preset name (only recorded for now)
+                                 # sew, sewing_tolerance_mm, weld, crease_deg,
+        material: brushed_aluminium  # material, uv_mode, tangent_source
+    material: null               # preset name (prep.materials: what it needs from the mesh)
     jobs: 1                      # >= 1
     part_timeout_s: 900          # per input file, s: a worker running longer is killed
     name_codepage: auto          # "auto" or a Python text codec (cp1252, shift_jis, ...)
@@ -81,6 +89,7 @@ import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from .errors import ConfigError, TessellationError
+from .materials import TANGENT_SOURCES
 
 if TYPE_CHECKING:  # prep.tessellate imports OCP, which a config check should not need
     from .tessellate import MeshSettings
@@ -92,9 +101,15 @@ MESH_ALGOS = ("delabella", "watson")  # the keys of prep.tessellate._ALGOS (a te
 TESSELLATION_OVERRIDES = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg",
                           "max_edge_length_mm", "guarantee", "max_triangles", "max_seconds")
 HEALING_OVERRIDES = ("sew", "sewing_tolerance_mm", "weld", "crease_deg")
-OVERRIDE_FIELDS = TESSELLATION_OVERRIDES + HEALING_OVERRIDES
+UV_OVERRIDES = ("uv_mode", "tangent_source")
+OVERRIDE_FIELDS = TESSELLATION_OVERRIDES + HEALING_OVERRIDES + UV_OVERRIDES + ("material",)
 TESSELLATION_KEYS = TESSELLATION_OVERRIDES + ("mesh_algo",)
 HEALING_KEYS = HEALING_OVERRIDES + ("sew_max_faces", "sew_max_seconds")
+# mm_per_repeat is scene-wide on purpose: one texel density for every part of a scene.
+UV_KEYS = UV_OVERRIDES + ("mm_per_repeat", "atlas_resolution", "atlas_padding", "uv_max_seconds")
+UV_MODES = ("atlas", "surface")
+# The YAML sections and the keys each holds; every other settings key is top-level.
+SECTIONS = {"tessellation": TESSELLATION_KEYS, "healing": HEALING_KEYS, "uv": UV_KEYS}
 TOP_SETTING_KEYS = ("overrides", "material", "jobs", "part_timeout_s", "name_codepage", "validate_gltf")
 _TOLERANCES = ("chord_tolerance_mm", "chord_tolerance_rel")
 
@@ -221,6 +236,12 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "sew_max_seconds": lambda v: _number(v, 0, math.inf, high_open=True),
     "weld": _flag,
     "crease_deg": lambda v: _number(v, 0, 180, low_open=False),
+    "uv_mode": lambda v: _choice(v, UV_MODES, "UV mode"),
+    "tangent_source": lambda v: None if v is None else _choice(v, TANGENT_SOURCES, "tangent source"),
+    "mm_per_repeat": lambda v: _number(v, 0, math.inf, high_open=True),
+    "atlas_resolution": lambda v: _count(v, 16),
+    "atlas_padding": lambda v: _count(v, 0),
+    "uv_max_seconds": lambda v: _number(v, 0, math.inf, high_open=True),
     "material": _material,
     "jobs": lambda v: _count(v, 1),
     "part_timeout_s": lambda v: _number(v, 0, math.inf, high_open=True),
@@ -228,7 +249,8 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "validate_gltf": _flag,
 }
 _FLOAT_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm",
-                 "max_seconds", "part_timeout_s", "sewing_tolerance_mm", "sew_max_seconds", "crease_deg")
+                 "max_seconds", "part_timeout_s", "sewing_tolerance_mm", "sew_max_seconds", "crease_deg",
+                 "mm_per_repeat", "uv_max_seconds")
 
 
 def _did_you_mean(word: str, known: Iterable[str]) -> str:
@@ -322,6 +344,17 @@ class Settings:
             tolerance and merge coincident vertices (`prep.weld.heal_mesh`).
         crease_deg: vertex normals of two faces meeting at a point are kept apart where
             they differ by more than this, degrees, [0, 180]; shared (smooth) below.
+        uv_mode: how texture coordinates are made for parts whose material samples a
+            texture (`prep.materials`): "atlas" (xatlas charts) or "surface" (each face's
+            (u, v) scaled by arc length). Other parts get none.
+        tangent_source: the direction TANGENT follows where the material needs one, or
+            None for the material's own: "atlas" (MikkTSpace from the UVs), "surface_u" /
+            "surface_v" (the exact surface's derivative), "axis" (global Y projected).
+        mm_per_repeat: texel density for the whole scene: one texture repeat covers this
+            many mm of surface on every part, mm, > 0.
+        atlas_resolution, atlas_padding: xatlas packing, texels.
+        uv_max_seconds: time bound on xatlas per part, s; past it the part falls back to
+            surface UVs (reported).
         material: material preset name; only recorded for now.
         jobs: parts converted in parallel, >= 1.
         part_timeout_s: wall-clock limit per input file, s, > 0: a file whose worker runs
@@ -349,6 +382,12 @@ class Settings:
     sew_max_seconds: float = 120.0
     weld: bool = True
     crease_deg: float = 30.0
+    uv_mode: str = "atlas"
+    tangent_source: str | None = None
+    mm_per_repeat: float = 100.0
+    atlas_resolution: int = 1024
+    atlas_padding: int = 2
+    uv_max_seconds: float = 60.0
     material: str | None = None
     jobs: int = 1
     part_timeout_s: float = 900.0
@@ -644,10 +683,16 @@ def _read(path: str | os.PathLike) -> tuple[_Doc, dict[str, tuple[Node, Node, bo
     return doc, top, root
 
 
-_IN_TESSELLATION = "goes under 'tessellation:' (or in a profile)"
-_TOP_LEVEL = "is a top-level key, not a tessellation one"
-_IN_HEALING = "goes under 'healing:' (or in a profile)"
-_TOP_LEVEL_NOT_HEALING = "is a top-level key, not a healing one"
+_SECTION_KEYS = tuple(k for keys in SECTIONS.values() for k in keys)
+
+
+def _in(section: str) -> str:
+    return f"goes under '{section}:' (or in a profile)"
+
+
+def _elsewhere() -> dict[str, str]:
+    """Hints for section keys given at the top level."""
+    return {k: _in(section) for section, keys in SECTIONS.items() for k in keys}
 
 
 def _settings_mapping(doc: _Doc, entries, keypath: str, allowed: tuple[str, ...],
@@ -716,19 +761,15 @@ def _build_settings(doc: _Doc, top, profile: str | None, allowed_top: tuple[str,
     file's `profile:`). Every profile is checked, chosen or not."""
     doc.check_keys(top, allowed_top, "", elsewhere)
     base: dict[str, object] = {}
-    if "tessellation" in top:
-        kn, vn, _ = top["tessellation"]
-        entries = doc.entries(vn, "tessellation")
-        base = _layer({}, _settings_mapping(doc, entries, "tessellation", TESSELLATION_KEYS,
-                                            {k: _TOP_LEVEL for k in TOP_SETTING_KEYS}
-                                            | {k: _IN_HEALING for k in HEALING_KEYS}))
+    for section, keys in SECTIONS.items():
+        if section not in top:
+            continue
+        kn, vn, _ = top[section]
+        entries = doc.entries(vn, section)
+        hints = {k: f"is a top-level key, not a {section} one" for k in TOP_SETTING_KEYS}
+        hints.update({k: _in(other) for other, ks in SECTIONS.items() if other != section for k in ks})
+        base = _layer(base, _settings_mapping(doc, entries, section, keys, hints))
     run_wide = {k: v for k, v in top.items() if k in TOP_SETTING_KEYS}
-    if "healing" in top:
-        kn, vn, _ = top["healing"]
-        entries = doc.entries(vn, "healing")
-        base = _layer(base, _settings_mapping(doc, entries, "healing", HEALING_KEYS,
-                                              {k: _TOP_LEVEL_NOT_HEALING for k in TOP_SETTING_KEYS}
-                                              | {k: _IN_TESSELLATION for k in TESSELLATION_KEYS}))
     base = _layer(base, _settings_mapping(doc, run_wide, "", TOP_SETTING_KEYS, {}))
 
     profiles: dict[str, dict[str, object]] = {}
@@ -738,7 +779,7 @@ def _build_settings(doc: _Doc, top, profile: str | None, allowed_top: tuple[str,
         for name, (pk, pv, _) in doc.entries(vn, "profiles").items():
             path = _join("profiles", name)
             profiles[name] = _settings_mapping(doc, doc.entries(pv, path), path,
-                                               TESSELLATION_KEYS + HEALING_KEYS + TOP_SETTING_KEYS, {})
+                                               _SECTION_KEYS + TOP_SETTING_KEYS, {})
     chosen = None
     if "profile" in top:
         pk, pv, _ = top["profile"]
@@ -783,9 +824,9 @@ def load_settings(path: str | os.PathLike, *, profile: str | None = None) -> Set
     `profile:`. Raises ConfigError."""
     doc, top, _ = _read(path)
     job_hint = "belongs in a job file (load_job); this file is read as settings only"
-    elsewhere = {k: _IN_TESSELLATION for k in TESSELLATION_KEYS} | {k: _IN_HEALING for k in HEALING_KEYS}
+    elsewhere = _elsewhere()
     elsewhere.update(inputs=job_hint, output=job_hint)
-    settings, _ = _build_settings(doc, top, profile, ("tessellation", "healing", "profile", "profiles")
+    settings, _ = _build_settings(doc, top, profile, tuple(SECTIONS) + ("profile", "profiles")
                                   + TOP_SETTING_KEYS, elsewhere)
     return settings
 
@@ -795,9 +836,9 @@ def load_job(path: str | os.PathLike, *, profile: str | None = None) -> Job:
     exist (a glob must match something). `profile` (e.g. from --profile) wins over the
     file's `profile:`. Raises ConfigError, before any work."""
     doc, top, root = _read(path)
-    elsewhere = {k: _IN_TESSELLATION for k in TESSELLATION_KEYS} | {k: _IN_HEALING for k in HEALING_KEYS}
-    settings, chosen = _build_settings(doc, top, profile, ("inputs", "output", "tessellation",
-                                       "healing", "profile", "profiles") + TOP_SETTING_KEYS, elsewhere)
+    elsewhere = _elsewhere()
+    settings, chosen = _build_settings(doc, top, profile, ("inputs", "output") + tuple(SECTIONS)
+                                  + ("profile", "profiles") + TOP_SETTING_KEYS, elsewhere)
     base = os.path.dirname(os.path.abspath(path))
     for key in ("inputs", "output"):
         if key not in top:

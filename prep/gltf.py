@@ -2,8 +2,8 @@
 
 In:  a `prep.part.Scene`: millimetres, 4x4 column-vector node matrices, linear RGBA colours.
 Out: one .glb file, written atomically and byte-for-byte reproducibly, and a dict of its
-     byte counts {"POSITION", "NORMAL", "indices", "json", "total"} (accessor data without
-     alignment padding; the padded JSON chunk; the file size).
+     byte counts {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "json", "total"}
+     (accessor data without alignment padding; the padded JSON chunk; the file size).
 Units: metres in the file, as glTF requires. Vertex positions are float32 relative to each
 part's own origin (its bounding-box centre rounded to whole millimetres), and that offset is
 folded into the translation of every node that places the part.
@@ -22,8 +22,9 @@ Layout of the file:
     primitive per distinct colour in the part, in order of first appearance; one material per
     distinct colour across the file, named by its sRGB hex (#rrggbb, #rrggbbaa when
     translucent).
-  * per primitive: POSITION and NORMAL (float32) of just the vertices it uses, indices uint16
-    when they fit, else uint32; each in its own 4-byte aligned buffer view of the one buffer.
+  * per primitive: POSITION and NORMAL (float32) of just the vertices it uses, TEXCOORD_0
+    and TANGENT only where the part carries them, indices uint16 when they fit, else
+    uint32; each in its own 4-byte aligned buffer view of the one buffer.
   * `asset.extras` = `scene.extras` updated by the `extras` argument (provenance and
     settings belong to the asset, not to a scene a viewer may rename); omitted when empty.
   * no extensions.
@@ -92,6 +93,9 @@ def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = No
 # --------------------------------------------------------------------------- document
 
 
+_TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4"}
+
+
 class _Builder:
     """Accumulates the glTF arrays and the binary buffer; every object it makes is used."""
 
@@ -103,7 +107,7 @@ class _Builder:
         self.nodes: list[dict] = []
         self.chunks: list[bytes] = []
         self.length = 0
-        self.counts = {"POSITION": 0, "NORMAL": 0, "indices": 0}
+        self.counts = {"POSITION": 0, "NORMAL": 0, "TEXCOORD_0": 0, "TANGENT": 0, "indices": 0}
         self._material_index: dict[tuple[float, ...], int] = {}
         self._material_names: set[str] = set()
         self._mesh_of_part: dict[int, tuple[int | None, np.ndarray]] = {}
@@ -126,7 +130,7 @@ class _Builder:
         component = {np.dtype("<f4"): _FLOAT, np.dtype("<u2"): _UNSIGNED_SHORT,
                      np.dtype("<u4"): _UNSIGNED_INT}[data.dtype]
         accessor = {"bufferView": self.add_view(data, target, kind), "componentType": component,
-                    "count": len(data), "type": "VEC3" if data.ndim == 2 else "SCALAR", **fields}
+                    "count": len(data), "type": _TYPES[data.shape[1] if data.ndim == 2 else 1], **fields}
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
@@ -345,13 +349,24 @@ def _add_mesh(b: _Builder, part: Part) -> tuple[int | None, np.ndarray]:
         nrm = _unit_normals(np.asarray(part.normals)[used], p_mm, local)
         idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
         rgba = tuple(_f32_float(v) for v in keys[g])
+        attributes = {
+            "POSITION": b.add_accessor(pos, _ARRAY_BUFFER, "POSITION",
+                                       min=[float(v) for v in pos.min(axis=0)],
+                                       max=[float(v) for v in pos.max(axis=0)]),
+            "NORMAL": b.add_accessor(nrm, _ARRAY_BUFFER, "NORMAL"),
+        }
+        # Written only where the part carries them: a material that samples no texture
+        # gets neither (prep.batch decides).
+        if part.texcoord is not None:
+            uv = np.asarray(part.texcoord, dtype=np.float64)[used]
+            if not np.isfinite(uv).all():
+                raise PrepError(f"part {part.name!r} has non-finite texture coordinates")
+            attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), _ARRAY_BUFFER, "TEXCOORD_0")
+        if part.tangent is not None:
+            attributes["TANGENT"] = b.add_accessor(_tangents(np.asarray(part.tangent)[used], nrm),
+                                                   _ARRAY_BUFFER, "TANGENT")
         primitives.append({
-            "attributes": {
-                "POSITION": b.add_accessor(pos, _ARRAY_BUFFER, "POSITION",
-                                           min=[float(v) for v in pos.min(axis=0)],
-                                           max=[float(v) for v in pos.max(axis=0)]),
-                "NORMAL": b.add_accessor(nrm, _ARRAY_BUFFER, "NORMAL"),
-            },
+            "attributes": attributes,
             "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices"),
             "material": b.material(rgba),
         })
@@ -395,6 +410,24 @@ def _unit_normals(normals: np.ndarray, p_mm: np.ndarray, local: np.ndarray) -> n
         n[still] = (0.0, 0.0, 1.0)
         length[still] = 1.0
     return (n / length[:, None]).astype("<f4")
+
+
+def _tangents(tangent: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+    """float32 glTF tangents against the normals as written: xyz made orthogonal to `nrm`
+    and unit again (float32 rounding, and normals _unit_normals replaced), w exactly +1 or
+    -1. Where nothing is left after projection, any unit vector perpendicular to the
+    normal (the validator requires unit length and orthogonality)."""
+    t = np.asarray(tangent, dtype=np.float64)
+    n = np.asarray(nrm, dtype=np.float64)
+    xyz = t[:, :3] - np.einsum("ij,ij->i", t[:, :3], n)[:, None] * n
+    length = np.linalg.norm(xyz, axis=1)
+    bad = ~(np.isfinite(length) & (length > 1e-6))
+    if bad.any():
+        other = np.where(np.abs(n[bad, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        xyz[bad] = np.cross(n[bad], other)
+        length[bad] = np.linalg.norm(xyz[bad], axis=1)
+    w = np.where(np.nan_to_num(t[:, 3], nan=1.0) < 0, -1.0, 1.0)
+    return np.column_stack([xyz / length[:, None], w]).astype("<f4")
 
 
 def _f32_float(v: np.float32) -> float:

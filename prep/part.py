@@ -17,8 +17,9 @@ import numpy as np
 
 @dataclass(frozen=True, eq=False)
 class Part:
-    """A meshed prototype shape. Vertices are not shared between B-rep faces (welding is a
-    later stage), so every per-face quantity stays exact.
+    """A meshed prototype shape. Out of tessellation, vertices are not shared between B-rep
+    faces, so every per-face quantity is exact; after welding (`prep.weld`) a vertex may
+    serve several faces, and `vertex_face`/`surface_uv` are then those of one of them.
 
     Attributes:
         name: the prototype's name (UTF-8), from the CAD file or derived from the file name.
@@ -33,6 +34,10 @@ class Part:
         face_colors: (n_faces, 4) float32, linear RGBA of each face; rows of NaN where a face
             has no colour of its own (it then takes `color`).
         color: (4,) float32 linear RGBA of the part, or None where the CAD file gives none.
+        texcoord: (n, 2) float32 texture coordinates (`prep.uv`: one unit is the scene's mm
+            per texture repeat), or None where no material of the part samples a texture.
+        tangent: (n, 4) float32, glTF TANGENT: xyz unit and orthogonal to the normal, w = +1
+            or -1 the bitangent's sign (`prep.tangents`), or None where none is needed.
     """
 
     name: str
@@ -44,6 +49,8 @@ class Part:
     triangle_face: np.ndarray
     face_colors: np.ndarray
     color: np.ndarray | None = None
+    texcoord: np.ndarray | None = None
+    tangent: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.positions)
@@ -54,9 +61,12 @@ class Part:
         assert self.triangles.ndim == 2 and self.triangles.shape[1] == 3
         assert self.triangle_face.shape == (len(self.triangles),)
         assert self.face_colors.ndim == 2 and self.face_colors.shape[1] == 4
+        assert self.texcoord is None or self.texcoord.shape == (n, 2), self.texcoord.shape
+        assert self.tangent is None or self.tangent.shape == (n, 4), self.tangent.shape
         for arr in (self.positions, self.normals, self.surface_uv, self.vertex_face,
-                    self.triangles, self.triangle_face, self.face_colors):
-            arr.flags.writeable = False  # frozen means the arrays too
+                    self.triangles, self.triangle_face, self.face_colors, self.texcoord, self.tangent):
+            if arr is not None:
+                arr.flags.writeable = False  # frozen means the arrays too
 
     @property
     def n_faces(self) -> int:

@@ -626,3 +626,46 @@ def test_healing_cli_flags():
     assert (s.sew, s.weld, s.sewing_tolerance_mm, s.crease_deg) == (False, False, 0.02, 60.0)
     with pytest.raises(ConfigError, match="--crease-deg: -1 is out of range"):
         apply_cli(Settings(), crease_deg=-1)
+
+
+# --------------------------------------------------------------------------- uv keys and materials
+
+def test_uv_section_and_material_overrides(tmp_path, cad_dir):
+    p = write(tmp_path, job_text("""
+        material: car_paint
+        uv:
+          uv_mode: surface
+          mm_per_repeat: 25
+          atlas_resolution: 2048
+          atlas_padding: 4
+          uv_max_seconds: 5
+        overrides:
+          - match: "rim*"
+            material: brushed_aluminium
+            tangent_source: surface_v
+        """))
+    s = load_job(p).settings
+    assert (s.material, s.uv_mode, s.mm_per_repeat, s.atlas_resolution, s.atlas_padding, s.uv_max_seconds) == \
+        ("car_paint", "surface", 25.0, 2048, 4, 5.0)
+    rim = s.for_part("Rim_FL")
+    assert (rim.material, rim.tangent_source, rim.mm_per_repeat) == ("brushed_aluminium", "surface_v", 25.0)
+    assert s.for_part("door").material == "car_paint"
+    # --material is the last word: it replaces the per-part material too
+    assert apply_cli(s, material="plain").for_part("Rim_FL").material == "plain"
+
+
+@pytest.mark.parametrize("body, line, message", [
+    ("uv:\n  uv_mode: cubic\n", 4, "uv.uv_mode: 'cubic' is not a UV mode"),
+    ("uv:\n  tangent_source: z\n", 4, "uv.tangent_source: 'z' is not a tangent source"),
+    ("uv:\n  mm_per_repeat: 0\n", 4, "uv.mm_per_repeat: 0 is out of range (0, inf)"),
+    ("uv:\n  atlas_resolution: 8\n", 4, "uv.atlas_resolution: 8 is out of range [16, inf)"),
+    ("mm_per_repeat: 10\n", 3, "goes under 'uv:'"),
+    ("uv:\n  crease_deg: 10\n", 4, "goes under 'healing:'"),
+    ("uv:\n  material: car_paint\n", 4, "is a top-level key, not a uv one"),
+    ("overrides:\n  - match: a*\n    mm_per_repeat: 3\n", 5, "mm_per_repeat"),
+])
+def test_bad_uv_values(tmp_path, cad_dir, body, line, message):
+    p = write(tmp_path, job_text(body))
+    msg = error(load_job, p)
+    assert msg.startswith(f"{p}:{line}:"), msg
+    assert message in msg, msg

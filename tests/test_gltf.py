@@ -182,11 +182,11 @@ def accessor(doc, binary, index):
     acc = doc["accessors"][index]
     view = doc["bufferViews"][acc["bufferView"]]
     dtype = {5126: "<f4", 5123: "<u2", 5125: "<u4"}[acc["componentType"]]
-    width = {"SCALAR": 1, "VEC3": 3}[acc["type"]]
+    width = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}[acc["type"]]
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
     assert start % 4 == 0
     arr = np.frombuffer(binary, dtype=dtype, count=acc["count"] * width, offset=start)
-    return arr.reshape(-1, 3) if width == 3 else arr
+    return arr.reshape(-1, width) if width > 1 else arr
 
 
 def node_matrix(node) -> np.ndarray:
@@ -711,3 +711,40 @@ def test_many_rotations_round_trip(validator, tmp_path):
     write_glb(scene, path)
     assert_clean(validator, path)
     check_geometry(path, scene, tol_mm=1e-4)
+
+
+def test_texcoords_and_tangents_only_where_the_part_has_them(validator, tmp_path):
+    """TEXCOORD_0 (VEC2) and TANGENT (VEC4) are written for a part that carries them, and
+    pass the validator: tangents unit, orthogonal to the written normals (a tangent given
+    slightly off is projected), w exactly +-1. A part without them writes neither."""
+    import dataclasses
+
+    plain = cube_part("plain")
+    n = len(plain.positions)
+    uv = (plain.positions[:, :2] / 7.0).astype(np.float32)
+    rng = np.random.default_rng(3)
+    t = np.cross(plain.normals, [0.3, 0.5, 0.8]) + 0.01 * rng.standard_normal((n, 3))
+    w = np.where(np.arange(n) % 2, -1.0, 1.0)[:, None] * 0.999
+    tangent = np.hstack([t, w]).astype(np.float32)
+    rich = dataclasses.replace(plain, name="rich", texcoord=uv, tangent=tangent)
+    for part, has in ((rich, True), (plain, False)):
+        path = tmp_path / f"{part.name}.glb"
+        sizes = write_glb(single(part), path)
+        # Infos only: the plain material has no normal texture to use them yet (the
+        # material presets that sample textures write one).
+        assert_clean(validator, path, allow=("UNUSED_MESH_TANGENT", "UNUSED_OBJECT") if has else ())
+        doc, binary = read_glb(path)
+        for prim in doc["meshes"][0]["primitives"]:
+            attrs = prim["attributes"]
+            assert ("TEXCOORD_0" in attrs) == has and ("TANGENT" in attrs) == has
+            if not has:
+                continue
+            nrm = accessor(doc, binary, attrs["NORMAL"]).astype(np.float64)
+            tan = accessor(doc, binary, attrs["TANGENT"]).astype(np.float64)
+            tex = accessor(doc, binary, attrs["TEXCOORD_0"])
+            assert doc["accessors"][attrs["TANGENT"]]["type"] == "VEC4"
+            assert np.abs(np.linalg.norm(tan[:, :3], axis=1) - 1).max() < 1e-6
+            assert np.abs(np.einsum("ij,ij->i", tan[:, :3], nrm)).max() < 1e-6
+            assert set(np.unique(tan[:, 3])) <= {-1.0, 1.0}
+            assert tex.shape[1] == 2 and np.isfinite(tex).all()
+        assert (sizes["TEXCOORD_0"] > 0) == has and (sizes["TANGENT"] > 0) == has
