@@ -385,48 +385,54 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
     against their faces' exact surfaces. Returns (max deviation mm over their centroid and
     edge-midpoint samples, number of changed triangles).
 
-    A triangle of face f is unchanged when face f had, before, a triangle whose corners
-    are, bit for bit, its corners: welding at the coincidence distance and renumbering
-    keep coordinates exactly. Every other triangle (a corner moved by a crack weld, a vertex
-    zipped in from the neighbouring face) is sampled afresh, with (u, v) guesses from the
-    nearest vertex face f had before. `faces` are the prototype's faces, indexed like
+    Each corner of a triangle of face f is matched to a vertex face f had before within
+    the coincidence distance (welding at that distance moves nothing a measurement could
+    see). A triangle is unchanged when all three corners match and face f had a triangle
+    of exactly those vertices. Every other triangle (a corner moved by a crack weld, a
+    vertex zipped in from the neighbouring face, a hole fill) is sampled afresh, each
+    sample's (u, v) guess that of the nearest vertex face f had. `faces` are the prototype's faces, indexed like
     `triangle_face`. Why not a bound (measured + most moved): a T-junction vertex moves
     its triangle onto the exact edge, closer to the surface, and the bound would fail
     parts whose mesh in fact holds.
     """
     from scipy.spatial import cKDTree
 
-    if len(after.triangles) == 0:
+    m = len(after.triangles)
+    if m == 0 or len(before.positions) == 0:
         return 0.0, 0
-    old = np.column_stack([before.vertex_face.astype(np.float64), before.positions])
+    eps = 1e-9 * max(1.0, float(np.abs(before.positions).max()))
+    k = min(8, len(before.positions))
+    _, near = cKDTree(before.positions).query(after.positions, k=k, distance_upper_bound=eps)
+    near = near.reshape(len(after.positions), k)
     corners = after.triangles.reshape(-1)
-    new = np.column_stack([np.repeat(after.triangle_face, 3).astype(np.float64), after.positions[corners]])
-    rows = np.ascontiguousarray(np.concatenate([old, new])).view(np.dtype((np.void, 32))).ravel()
-    _, inverse = np.unique(rows, return_inverse=True)
-    known = np.zeros(inverse.max() + 1, dtype=bool)
-    known[inverse[: len(old)]] = True
-    ids_new = inverse[len(old):].reshape(-1, 3)
-    changed = ~known[ids_new].all(axis=1)
-    # Corners all known is not enough: a hole fill joins known vertices into a new
-    # triangle. Compare the triangles themselves (face and corner ids, in any order).
-    ids_old = inverse[: len(old)][before.triangles]
-    keys_old = np.column_stack([before.triangle_face, np.sort(ids_old, axis=1)]).astype(np.int64)
-    keys_new = np.column_stack([after.triangle_face, np.sort(ids_new, axis=1)]).astype(np.int64)
-    rows = np.ascontiguousarray(np.concatenate([keys_old, keys_new])).view(np.dtype((np.void, 32))).ravel()
-    _, tinv = np.unique(rows, return_inverse=True)
-    had = np.zeros(tinv.max() + 1, dtype=bool)
-    had[tinv[: len(keys_old)]] = True
-    changed |= ~had[tinv[len(keys_old):]]
+    cand = near[corners]                                     # (3m, k), len(before) = none
+    valid = cand < len(before.positions)
+    face_of = np.where(valid, before.vertex_face[np.minimum(cand, len(before.positions) - 1)], -1)
+    same = face_of == np.repeat(after.triangle_face, 3)[:, None]
+    hit = same.any(axis=1)
+    match = np.where(hit, cand[np.arange(len(cand)), same.argmax(axis=1)], -1).reshape(m, 3)
+    known = (match >= 0).all(axis=1)
+    # A triangle of matched corners is unchanged if face f had it (any corner order).
+    n_old = len(before.positions) + 1
+    key_old = np.sort(before.triangles, axis=1) @ np.array([n_old * n_old, n_old, 1], dtype=np.int64)
+    key_new = np.sort(np.where(match >= 0, match, 0), axis=1) @ np.array([n_old * n_old, n_old, 1], dtype=np.int64)
+    order = np.argsort(key_old, kind="stable")
+    pos = np.clip(np.searchsorted(key_old[order], key_new), 0, len(key_old) - 1)
+    had = (key_old[order][pos] == key_new) & (before.triangle_face[order][pos] == after.triangle_face)
+    changed = ~(known & had)
     worst = 0.0
+    p = after.positions
     for f in np.unique(after.triangle_face[changed]).tolist():
-        mine = before.vertex_face == f
-        if not mine.any():
+        mine = np.flatnonzero(before.vertex_face == f)
+        if len(mine) == 0:
             continue
         t = after.triangles[changed & (after.triangle_face == f)]
-        p = after.positions
         pts = np.concatenate([p[t].mean(axis=1), 0.5 * (p[t[:, [0, 1, 2]]] + p[t[:, [1, 2, 0]]]).reshape(-1, 3)])
-        _, near = cKDTree(before.positions[mine]).query(pts)
-        d = distances(faces[f], pts, before.surface_uv[mine][near])
+        # The guess is the nearest vertex's own (u, v): averaging corners' (u, v) would
+        # land on the far side of a periodic surface where a triangle touches its seam.
+        _, j = cKDTree(before.positions[mine]).query(pts)
+        uvs = before.surface_uv[mine[j]]
+        d = distances(faces[f], pts, uvs)
         if d is not None and len(d):
             worst = max(worst, float(d.max()))
     return worst, int(changed.sum())
