@@ -23,9 +23,11 @@ profiles:
     overrides:
       - match: [rim*, felge*, wheel*]
         chord_tolerance_mm: 0.01
+        material: brushed_aluminium
       - match: [body*, karosserie*, lack*, paint*]
         chord_tolerance_mm: 0.2
         max_edge_length_mm: null
+        material: car_paint
 
 tessellation:
   # Measured and refined per face: the tolerance is what the file gets, not a hint.
@@ -50,17 +52,29 @@ healing:
   # Faces meeting at more than this keep split normals (hard edge); below, one normal.
   crease_deg: 30
 
+uv:
+  # Only parts whose material samples a texture get UVs and tangents.
+  uv_mode: null          # the material's choice (prep/materials.py)
+  mm_per_repeat: 100     # one texture repeat per 100 mm on every part
+  atlas_resolution: 1024
+  atlas_padding: 2
+  uv_max_seconds: 60     # xatlas bound per part; past it, surface UVs (reported)
+
 # Matched against part (prototype) names, case-insensitively; the first match wins, and a
 # glob must match the whole name ("rim*" takes rim_FL, not front_rim).
 overrides:
-  # Polished rims show every facet in reflections.
+  # Polished rims show every facet in reflections; they are brushed aluminium (the NDF
+  # shader: UVs and tangents along the surface's u, the turning direction).
   - match: [rim*, felge*, wheel*]
     chord_tolerance_mm: 0.05
+    material: brushed_aluminium
   # Large painted panels: at the base tolerance they would eat most of the triangle
-  # budget, and their curvature is gentle enough that 0.2 mm does not show.
+  # budget, and their curvature is gentle enough that 0.2 mm does not show. Metallic
+  # paint: flakes need UVs (an atlas) and MikkTSpace tangents.
   - match: [body*, karosserie*, lack*, paint*]
     chord_tolerance_mm: 0.2
     max_edge_length_mm: null
+    material: car_paint
 
 material: null
 # OCCT already meshes each part with parallel threads and CI has 2 cores: more parts at

@@ -45,10 +45,12 @@ REPORT_SCHEMA = """report.json:
          boundary: cracks left), "non_manifold_edges": int,
      "tjunctions_fixed": int, "degenerate_removed": int,
      "sew_bound_hit": null or [why sewing was skipped: face count or time bound],
+     "xatlas_seconds": float (all parts), "uv_fallbacks": int (parts that fell back to surface UVs),
      "unit": file's length unit, "format": "step" | "iges", "material": preset or null,
-     "bytes": {"POSITION": int, "NORMAL": int, "indices": int, "json": int, "total": int},
+     "bytes": {"POSITION": int, "NORMAL": int, "TEXCOORD_0": int, "TANGENT": int, "indices": int,
+               "json": int, "total": int},
      "seconds": float,
-     "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "write": s},
+     "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "uv": s, "write": s},
      "meshes": [per prototype: {"name", "triangles", "instances", "max_deviation_mm",
                 "mesh_max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "guarantee",
                 "faces", "faces_refined", "faces_over", "faces_unmeasured",
@@ -61,7 +63,11 @@ REPORT_SCHEMA = """report.json:
                 "non_manifold_before", "non_manifold_after", "tjunctions_fixed",
                 "degenerate_removed", "holes_filled", "merged_points", "refused_merges", "crease_splits",
                 "flipped_triangles", "max_moved_mm", "triangles_changed",
-                "changed_max_deviation_mm", "remeasure_seconds", "weld_seconds"}}]}
+                "changed_max_deviation_mm", "remeasure_seconds", "weld_seconds"},
+                "uv": {"material", "texcoord", "tangent_source", "mode_used", "fallback",
+                "fallback_reason", "xatlas_seconds", "charts", "stretch_median", "stretch_p99",
+                "mirrored_triangles", "vertices_before", "vertices_after", "frame_errors",
+                "seconds"}}]}
   ]
 }"""
 
@@ -100,12 +106,13 @@ def convert_file(source: str, output: str, settings) -> dict:
                 for proto in model.prototypes]
         t_sew = time.perf_counter() - t_s
         parts, meshes = [], []
-        t_mesh = t_measure = t_weld = 0.0
+        t_mesh = t_measure = t_weld = t_uv = 0.0
         for k, (proto, sew_info) in enumerate(zip(model.prototypes, sewn)):
             part, mesh = _mesh_prototype(sew_info, settings.for_part(proto.name))
             t_mesh += mesh.pop("_seconds_mesh")
             t_measure += mesh.pop("_seconds_measure")
             t_weld += mesh["healing"]["weld_seconds"]
+            t_uv += mesh["uv"]["seconds"]
             mesh["instances"] = int(instances[k])
             parts.append(part)
             meshes.append(mesh)
@@ -153,9 +160,11 @@ def convert_file(source: str, output: str, settings) -> dict:
             "tjunctions_fixed": int(total("tjunctions_fixed")),
             "degenerate_removed": int(total("degenerate_removed")),
             "sew_bound_hit": sorted({h["sew_skipped"] for h in heal if h["sew_bound_hit"]}) or None,
+            "xatlas_seconds": float(sum(m["uv"]["xatlas_seconds"] for m in meshes)),
+            "uv_fallbacks": int(sum(m["uv"]["fallback"] for m in meshes)),
             "bytes": sizes,
             "seconds_by_stage": {"read": t_read, "sew": t_sew, "mesh": t_mesh, "measure": t_measure,
-                                 "weld": t_weld, "write": t_write},
+                                 "weld": t_weld, "uv": t_uv, "write": t_write},
             "meshes": meshes,
         })
     except PrepError as err:
@@ -251,6 +260,9 @@ def _mesh_prototype(sew_info: dict, part_settings):
             "crease_splits": 0, "flipped_triangles": 0, "max_moved_mm": 0.0,
             "triangles_changed": 0, "changed_max_deviation_mm": 0.0, "remeasure_seconds": 0.0,
         })
+    t_uv = time.perf_counter()
+    part, uv_entry = _surface_data(part, proto, part_settings)
+    uv_entry["seconds"] = time.perf_counter() - t_uv
     # The triangles healing changed were measured again (remeasure_changed); the others
     # keep their samples. The max over both is what the written mesh holds (the samples of
     # triangles healing replaced stay in, which can only overstate it).
@@ -265,10 +277,55 @@ def _mesh_prototype(sew_info: dict, part_settings):
         "faces_area_mismatch": rep.faces_area_mismatch,
         "estimated_triangles": rep.estimated_triangles, "rounds": rep.rounds,
         "open_edges": healing["open_edges_after"], "message": rep.message, "healing": healing,
+        "uv": uv_entry,
         "_seconds_mesh": rep.seconds_mesh,
         "_seconds_measure": rep.seconds_measure + healing["remeasure_seconds"],
     }
     return part, mesh
+
+
+# xatlas measured here at about 0.37 ms per triangle on a 78 k-triangle rim (28.5 s) and
+# growing faster than linearly; a part predicted past its time bound goes straight to
+# surface UVs instead of spending the bound first.
+XATLAS_SECONDS_PER_TRIANGLE = 0.4e-3
+
+
+def _surface_data(part, proto, part_settings):
+    """Texture coordinates and tangent frames, only where the part's material samples a
+    texture (`prep.materials`). Returns (part, the report's "uv" entry)."""
+    from .materials import needs
+
+    need = needs(part_settings.material, part_settings.tangent_source, part_settings.uv_mode)
+    entry = {"material": part_settings.material, "texcoord": need.texcoord, "tangent_source": None,
+             "mode_used": None, "fallback": False, "fallback_reason": None, "xatlas_seconds": 0.0,
+             "charts": None, "stretch_median": None, "stretch_p99": None, "mirrored_triangles": None,
+             "vertices_before": len(part.positions), "vertices_after": len(part.positions),
+             "frame_errors": None}
+    if need.texcoord:
+        from .uv import UVSettings, texcoords
+
+        mode = need.uv_mode or "atlas"
+        early = None
+        if mode == "atlas" and part.n_triangles * XATLAS_SECONDS_PER_TRIANGLE > part_settings.uv_max_seconds:
+            mode = "surface"
+            early = (f"xatlas skipped: {part.n_triangles} triangles predicted over "
+                     f"uv_max_seconds ({part_settings.uv_max_seconds:g} s)")
+        settings = UVSettings(mode=mode, mm_per_repeat=part_settings.mm_per_repeat,
+                              atlas_resolution=part_settings.atlas_resolution,
+                              atlas_padding=part_settings.atlas_padding,
+                              max_seconds=part_settings.uv_max_seconds)
+        part, u = texcoords(part, proto.faces, settings)
+        entry.update({"mode_used": u.mode_used, "fallback": bool(u.fallback or early),
+                      "fallback_reason": early or u.fallback_reason, "xatlas_seconds": u.xatlas_seconds or 0.0,
+                      "charts": u.charts, "stretch_median": u.stretch_median, "stretch_p99": u.stretch_p99,
+                      "mirrored_triangles": u.mirrored_triangles, "vertices_after": len(part.positions)})
+    if need.tangent:
+        from .tangents import frame_errors, with_tangents
+
+        part = with_tangents(part, need.tangent_source, proto.faces)
+        entry.update({"tangent_source": need.tangent_source, "vertices_after": len(part.positions),
+                      "frame_errors": frame_errors(part.normals, part.tangent)})
+    return part, entry
 
 
 def _worker(conn) -> None:

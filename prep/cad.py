@@ -8,7 +8,8 @@ Out: `CadModel`: the assembly tree (`prep.part.Node`, leaves referencing prototy
 Units: millimetres. The XCAF document's length unit is set to mm, so OCCT scales the file's
 unit (inch, metre, ...) while transferring.
 
-This module and `prep.tessellate` are the only ones that import OCP.
+The stages that need the exact B-rep (this module, `prep.heal`, `prep.tessellate`,
+`prep.tangents`, and `prep.uv` lazily) import OCP; the mesh-only stages do not.
 """
 
 from __future__ import annotations

@@ -41,7 +41,7 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
       weld: true                 # zip T-junctions and gaps, weld vertices after meshing
       crease_deg: 30             # normals of faces meeting at more than this stay split
     uv:                          # only for parts whose material samples a texture
-      uv_mode: atlas             # atlas (xatlas) | surface (face (u, v) by arc length)
+      uv_mode: null              # null: the material's | atlas (xatlas) | surface (face (u, v))
       tangent_source: null       # null: the material's | atlas | surface_u | surface_v | axis
       mm_per_repeat: 100         # texel density of the whole scene: mm per texture repeat
       atlas_resolution: 1024     # xatlas packing, texels (>= 16)
@@ -236,7 +236,7 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "sew_max_seconds": lambda v: _number(v, 0, math.inf, high_open=True),
     "weld": _flag,
     "crease_deg": lambda v: _number(v, 0, 180, low_open=False),
-    "uv_mode": lambda v: _choice(v, UV_MODES, "UV mode"),
+    "uv_mode": lambda v: None if v is None else _choice(v, UV_MODES, "UV mode"),
     "tangent_source": lambda v: None if v is None else _choice(v, TANGENT_SOURCES, "tangent source"),
     "mm_per_repeat": lambda v: _number(v, 0, math.inf, high_open=True),
     "atlas_resolution": lambda v: _count(v, 16),
@@ -345,8 +345,9 @@ class Settings:
         crease_deg: vertex normals of two faces meeting at a point are kept apart where
             they differ by more than this, degrees, [0, 180]; shared (smooth) below.
         uv_mode: how texture coordinates are made for parts whose material samples a
-            texture (`prep.materials`): "atlas" (xatlas charts) or "surface" (each face's
-            (u, v) scaled by arc length). Other parts get none.
+            texture (`prep.materials`): "atlas" (xatlas charts), "surface" (each face's
+            (u, v) scaled by arc length), or None for the material's own choice. Other
+            parts get none.
         tangent_source: the direction TANGENT follows where the material needs one, or
             None for the material's own: "atlas" (MikkTSpace from the UVs), "surface_u" /
             "surface_v" (the exact surface's derivative), "axis" (global Y projected).
@@ -382,7 +383,7 @@ class Settings:
     sew_max_seconds: float = 120.0
     weld: bool = True
     crease_deg: float = 30.0
-    uv_mode: str = "atlas"
+    uv_mode: str | None = None
     tangent_source: str | None = None
     mm_per_repeat: float = 100.0
     atlas_resolution: int = 1024

@@ -15,7 +15,7 @@ What sewing leaves free is the part's true boundary (the outer edge of a panel) 
 wider than the tolerance; `SewResult.free_boundary_length_mm` measures it, so the mesh
 stage can tell cracks from real boundaries.
 
-This module is the only one besides `prep.cad` and `prep.tessellate` that imports OCP.
+Like `prep.cad` and `prep.tessellate`, this module works on the exact B-rep, through OCP.
 """
 
 from __future__ import annotations

@@ -34,25 +34,33 @@ class Needs:
         tangent: TANGENT (implies texcoord when the source is "atlas").
         tangent_source: "atlas" (MikkTSpace from TEXCOORD_0), "surface_u" / "surface_v"
             (the exact surface's derivative), "axis" (a fixed axis projected), or None.
+        uv_mode: "atlas" or "surface" (`prep.uv`), the material's preference where the
+            config names none.
     """
 
     texcoord: bool = False
     tangent: bool = False
     tangent_source: str | None = None
+    uv_mode: str | None = None
 
 
 PRESETS: dict[str, Needs] = {
-    "brushed_aluminium": Needs(texcoord=True, tangent=True, tangent_source="surface_u"),
-    "car_paint": Needs(texcoord=True, tangent=True, tangent_source="atlas"),
+    # Grain runs along the surface parameter, so its UVs are the surface's too.
+    "brushed_aluminium": Needs(texcoord=True, tangent=True, tangent_source="surface_u", uv_mode="surface"),
+    # Flakes are isotropic: an atlas gives the least stretch.
+    "car_paint": Needs(texcoord=True, tangent=True, tangent_source="atlas", uv_mode="atlas"),
 }
 
 
-def needs(material: str | None, tangent_source: str | None = None) -> Needs:
-    """What `material` needs; `tangent_source` (from the config) replaces the preset's
-    direction where the material needs a tangent at all."""
+def needs(material: str | None, tangent_source: str | None = None,
+          uv_mode: str | None = None) -> Needs:
+    """What `material` needs; `tangent_source` and `uv_mode` (from the config) replace the
+    preset's where the material needs a tangent or texture coordinates at all."""
     base = PRESETS.get(material or "", Needs())
     if base.tangent and tangent_source is not None:
         assert tangent_source in TANGENT_SOURCES, tangent_source
-        return Needs(texcoord=base.texcoord or tangent_source == "atlas", tangent=True,
-                     tangent_source=tangent_source)
+        base = Needs(texcoord=base.texcoord or tangent_source == "atlas", tangent=True,
+                     tangent_source=tangent_source, uv_mode=base.uv_mode or "atlas")
+    if base.texcoord and uv_mode is not None:
+        base = Needs(base.texcoord, base.tangent, base.tangent_source, uv_mode)
     return base

@@ -146,8 +146,9 @@ def mesh_colors(doc: dict, mesh: int) -> list[tuple[float, ...]]:
     return out
 
 
-def schema_keys() -> tuple[set, set, set, set, set]:
-    """Key names REPORT_SCHEMA documents: (top level, totals, part entry, mesh entry)."""
+def schema_keys() -> tuple[set, set, set, set, set, set]:
+    """Key names REPORT_SCHEMA documents: (top level, totals, part entry, mesh entry, the
+    mesh entry's "healing", its "uv")."""
     text = REPORT_SCHEMA
     top_end = text.index('"totals"')
     top = set(re.findall(r'"(\w+)":', text[:top_end])) | {"totals", "parts"}
@@ -157,18 +158,20 @@ def schema_keys() -> tuple[set, set, set, set, set]:
     meshes_at = text.index('"meshes"', parts_start)
     part = set(re.findall(r'"(\w+)":', text[parts_start:meshes_at])) - {"parts"}
     part |= {"meshes"}
-    part -= {"POSITION", "NORMAL", "indices", "json", "total", "read", "sew", "mesh", "measure",
-             "weld", "write"}
+    part -= {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "json", "total", "read", "sew",
+             "mesh", "measure", "weld", "uv", "write"}
     mesh_src = text[meshes_at: text.index("]", meshes_at)]
     mesh_src, healing_src = mesh_src.split("{", 1)[1].split('"healing"', 1)
-    mesh = set(re.findall(r'"(\w+)"', mesh_src)) | {"healing"}
+    healing_src, uv_src = healing_src.split('"uv"', 1)
+    mesh = set(re.findall(r'"(\w+)"', mesh_src)) | {"healing", "uv"}
     healing = set(re.findall(r'"(\w+)"', healing_src))
-    return top, totals, part, mesh, healing
+    uv = set(re.findall(r'"(\w+)"', uv_src))
+    return top, totals, part, mesh, healing, uv
 
 
 def check_report_schema(report: dict) -> None:
     """Every key REPORT_SCHEMA names is present (ok entries: all of them) with its type."""
-    top, totals, part_keys, mesh_keys, healing_keys = schema_keys()
+    top, totals, part_keys, mesh_keys, healing_keys, uv_keys = schema_keys()
     assert {"prep_version", "settings", "totals", "parts"} <= top  # the parser itself works
     assert {"source", "status", "error", "max_deviation_mm", "bytes", "meshes"} <= part_keys
     assert {"name", "triangles", "guarantee", "faces_unmeasured", "message"} <= mesh_keys
@@ -201,7 +204,7 @@ def check_report_schema(report: dict) -> None:
             assert isinstance(p[k], float) and math.isfinite(p[k]) and p[k] >= 0, (k, p[k])
         assert p["p99_deviation_mm"] <= p["max_deviation_mm"]
         assert set(p["bytes"]) >= {"POSITION", "NORMAL", "indices", "json", "total"}
-        assert set(p["seconds_by_stage"]) >= {"read", "sew", "mesh", "measure", "weld", "write"}
+        assert set(p["seconds_by_stage"]) >= {"read", "sew", "mesh", "measure", "weld", "uv", "write"}
         assert os.path.getsize(p["output"]) == p["bytes"]["total"]
         assert p["meshes"], p["source"]
         for m in p["meshes"]:
@@ -211,6 +214,8 @@ def check_report_schema(report: dict) -> None:
             assert m["instances"] >= 1
             missing = healing_keys - set(m["healing"])
             assert not missing, f"{p['source']} mesh {m.get('name')} healing: missing {sorted(missing)}"
+            missing = uv_keys - set(m["uv"])
+            assert not missing, f"{p['source']} mesh {m.get('name')} uv: missing {sorted(missing)}"
         assert sum(m["triangles"] for m in p["meshes"]) == p["triangles"]
         assert sum(m["triangles"] * m["instances"] for m in p["meshes"]) == p["triangles_drawn"]
 
@@ -567,6 +572,8 @@ def test_jobs_do_not_change_a_byte(tmp_path):
             for m in p["meshes"]:
                 for k in ("sew_seconds", "weld_seconds", "remeasure_seconds"):
                     m["healing"].pop(k)
+                m["uv"].pop("seconds"), m["uv"].pop("xatlas_seconds")
+            p.pop("xatlas_seconds")
         return r
     assert stable(outs["1"]) == stable(outs["2"])
 
@@ -626,3 +633,52 @@ def test_closed_parts_weld_closed_with_hard_edges(tmp_path):
     assert h["sew_skipped"] == "no free edges" and not h["sew_bound_hit"]
     assert h["crease_splits"] > 0 and h["flipped_triangles"] == 0
     assert h["max_moved_mm"] <= 1e-6
+
+
+# --------------------------------------------------------------------------- (g) UVs and tangents
+
+
+def _primitives(path):
+    data = Path(path).read_bytes()
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + jlen].decode("utf-8"))
+    return [p for m in doc.get("meshes", []) for p in m["primitives"]]
+
+
+def test_materials_decide_texcoords_and_tangents(tmp_path, validator):
+    """A part whose material samples a texture gets TEXCOORD_0 and TANGENT (brushed
+    aluminium: surface u direction; car paint: MikkTSpace from the atlas); a part without
+    such a material gets neither. The frames meet glTF's definition within 1e-3, and the
+    report gives the xatlas time and the fallbacks."""
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(
+        "overrides:\n"
+        "  - match: rim*\n    material: brushed_aluminium\n"
+        "  - match: body*\n    material: car_paint\n", encoding="utf-8")
+    out = tmp_path / "out"
+    srcs = [str(SAMPLES / n) for n in ("rim.step", "body_panel.step", "patches.igs")]
+    assert main(["batch", *srcs, "-o", str(out), "-c", str(cfg), "--tolerance", COARSE, "-q"]) == 0
+    report = _report(out)
+    check_report_schema(report)
+    by = {Path(p["source"]).name: p for p in report["parts"]}
+    expect = {"rim.step": "surface_u", "body_panel.step": "atlas", "patches.igs": None}
+    for name, source in expect.items():
+        p = by[name]
+        (m,) = p["meshes"]
+        assert m["uv"]["tangent_source"] == source, (name, m["uv"])
+        prims = _primitives(p["output"])
+        for prim in prims:
+            assert ("TANGENT" in prim["attributes"]) == (source is not None), name
+            assert ("TEXCOORD_0" in prim["attributes"]) == (source is not None), name
+        if source is None:
+            assert p["bytes"]["TANGENT"] == p["bytes"]["TEXCOORD_0"] == 0
+            continue
+        errs = m["uv"]["frame_errors"]
+        assert errs["finite"] and errs["count"] == m["uv"]["vertices_after"], (name, errs)
+        assert max(errs["max_length_error"], errs["max_normal_dot"], errs["max_w_error"]) <= 1e-3, (name, errs)
+        assert m["uv"]["mode_used"] in ("atlas", "surface") and not m["uv"]["fallback"], m["uv"]
+        assert p["uv_fallbacks"] == 0 and p["xatlas_seconds"] >= 0
+    assert by["body_panel.step"]["xatlas_seconds"] > 0  # car paint: atlas mode by default
+    reports = validator([by[n]["output"] for n in expect])
+    for path, r in reports.items():
+        assert r["numErrors"] == 0 and r["numWarnings"] == 0, (path, r["messages"][:5])

@@ -106,8 +106,11 @@ def corpus(tmp_path_factory):
     "out", "seconds"}."""
     files = find_cad_files([CORPUS])
     out = tmp_path_factory.mktemp("corpus_out")
+    # Brushed aluminium on every part: surface UVs and exact-surface tangents for the
+    # whole corpus (the atlas and MikkTSpace paths are tested on shapes and the rim; an
+    # atlas of every corpus part would cost minutes).
     settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
-                        part_timeout_s=PART_TIMEOUT_S)
+                        part_timeout_s=PART_TIMEOUT_S, material="brushed_aluminium")
     t0 = time.perf_counter()
     report = run_batch(files, out, settings, jobs=JOBS)
     seconds = time.perf_counter() - t0
@@ -376,3 +379,23 @@ def test_meshes_over_untrimmed_regions_are_reported(corpus):
     assert "area unlike their trimmed B-rep face" in msg, msg
     false = {rel: n for rel, n in flagged.items() if n and rel in VALID and rel not in _HOLE_MESHED_OVER}
     assert not false, false
+
+
+# --------------------------------------------------------------------------- UVs and tangents (issue 4)
+
+def test_tangent_frames_meet_gltf_on_every_part(corpus):
+    """The acceptance maxima, on every corpus part (sphere poles and cone apexes among
+    them): | |T| - 1 |, |T.N| and | |w| - 1 | at most 1e-3, every value finite."""
+    worst, bad = {}, []
+    for rel, p in sorted(corpus["entries"].items()):
+        if p["status"] != "ok":
+            continue
+        for m in p["meshes"]:
+            e = m["uv"]["frame_errors"]
+            if e is None:
+                continue  # a part without triangles
+            worst[rel] = max(worst.get(rel, 0.0), e["max_length_error"], e["max_normal_dot"], e["max_w_error"])
+            if not e["finite"] or worst[rel] > 1e-3:
+                bad.append((rel, m["name"], e))
+        assert p["uv_fallbacks"] == 0, (rel, [m["uv"]["fallback_reason"] for m in p["meshes"]])
+    assert worst and not bad, bad[:5]
