@@ -58,6 +58,7 @@ uv:
   mm_per_repeat: 100     # one texture repeat per 100 mm on every part
   atlas_resolution: 1024
   atlas_padding: 2
+  atlas_max_cost: 2      # xatlas's default; lower gives more, flatter charts
   uv_max_seconds: 60     # xatlas bound per part; past it, surface UVs (reported)
 
 # Matched against part (prototype) names, case-insensitively; the first match wins, and a

@@ -313,6 +313,8 @@ def _surface_data(part, proto, part_settings):
         settings = UVSettings(mode=mode, mm_per_repeat=part_settings.mm_per_repeat,
                               atlas_resolution=part_settings.atlas_resolution,
                               atlas_padding=part_settings.atlas_padding,
+                              max_cost=part_settings.atlas_max_cost,
+                              max_chart_area=part_settings.atlas_max_chart_area_mm2 or 0.0,
                               max_seconds=part_settings.uv_max_seconds)
         part, u = texcoords(part, proto.faces, settings)
         entry.update({"mode_used": u.mode_used, "fallback": bool(u.fallback or early),

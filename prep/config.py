@@ -46,6 +46,8 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
       mm_per_repeat: 100         # texel density of the whole scene: mm per texture repeat
       atlas_resolution: 1024     # xatlas packing, texels (>= 16)
       atlas_padding: 2           # texels between charts
+      atlas_max_cost: 2          # xatlas chart cost; lower: more, flatter charts
+      atlas_max_chart_area_mm2: null  # largest chart, or null for no limit
       uv_max_seconds: 60         # xatlas bound per part; past it, surface UVs (reported)
     overrides:                   # per part name; the first match wins
       - match: "rim*"            # fnmatch glob, case-insensitive, or a list of globs
@@ -106,7 +108,8 @@ OVERRIDE_FIELDS = TESSELLATION_OVERRIDES + HEALING_OVERRIDES + UV_OVERRIDES + ("
 TESSELLATION_KEYS = TESSELLATION_OVERRIDES + ("mesh_algo",)
 HEALING_KEYS = HEALING_OVERRIDES + ("sew_max_faces", "sew_max_seconds")
 # mm_per_repeat is scene-wide on purpose: one texel density for every part of a scene.
-UV_KEYS = UV_OVERRIDES + ("mm_per_repeat", "atlas_resolution", "atlas_padding", "uv_max_seconds")
+UV_KEYS = UV_OVERRIDES + ("mm_per_repeat", "atlas_resolution", "atlas_padding", "atlas_max_cost",
+                          "atlas_max_chart_area_mm2", "uv_max_seconds")
 UV_MODES = ("atlas", "surface")
 # The YAML sections and the keys each holds; every other settings key is top-level.
 SECTIONS = {"tessellation": TESSELLATION_KEYS, "healing": HEALING_KEYS, "uv": UV_KEYS}
@@ -241,6 +244,8 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "mm_per_repeat": lambda v: _number(v, 0, math.inf, high_open=True),
     "atlas_resolution": lambda v: _count(v, 16),
     "atlas_padding": lambda v: _count(v, 0),
+    "atlas_max_cost": lambda v: _number(v, 0, math.inf, high_open=True),
+    "atlas_max_chart_area_mm2": lambda v: _number(v, 0, math.inf, high_open=True, nullable=True),
     "uv_max_seconds": lambda v: _number(v, 0, math.inf, high_open=True),
     "material": _material,
     "jobs": lambda v: _count(v, 1),
@@ -250,7 +255,7 @@ _CHECKS: dict[str, Callable[[object], object]] = {
 }
 _FLOAT_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm",
                  "max_seconds", "part_timeout_s", "sewing_tolerance_mm", "sew_max_seconds", "crease_deg",
-                 "mm_per_repeat", "uv_max_seconds")
+                 "mm_per_repeat", "uv_max_seconds", "atlas_max_cost", "atlas_max_chart_area_mm2")
 
 
 def _did_you_mean(word: str, known: Iterable[str]) -> str:
@@ -354,6 +359,9 @@ class Settings:
         mm_per_repeat: texel density for the whole scene: one texture repeat covers this
             many mm of surface on every part, mm, > 0.
         atlas_resolution, atlas_padding: xatlas packing, texels.
+        atlas_max_cost: xatlas charts stop growing past this cost (normal deviation,
+            roundness, seams; xatlas's default 2): lower gives more, flatter charts.
+        atlas_max_chart_area_mm2: largest chart, mm^2, or None for no limit.
         uv_max_seconds: time bound on xatlas per part, s; past it the part falls back to
             surface UVs (reported).
         material: material preset name; only recorded for now.
@@ -388,6 +396,8 @@ class Settings:
     mm_per_repeat: float = 100.0
     atlas_resolution: int = 1024
     atlas_padding: int = 2
+    atlas_max_cost: float = 2.0
+    atlas_max_chart_area_mm2: float | None = None
     uv_max_seconds: float = 60.0
     material: str | None = None
     jobs: int = 1

@@ -638,6 +638,8 @@ def test_uv_section_and_material_overrides(tmp_path, cad_dir):
           mm_per_repeat: 25
           atlas_resolution: 2048
           atlas_padding: 4
+          atlas_max_cost: 1.5
+          atlas_max_chart_area_mm2: 2500
           uv_max_seconds: 5
         overrides:
           - match: "rim*"
@@ -647,6 +649,7 @@ def test_uv_section_and_material_overrides(tmp_path, cad_dir):
     s = load_job(p).settings
     assert (s.material, s.uv_mode, s.mm_per_repeat, s.atlas_resolution, s.atlas_padding, s.uv_max_seconds) == \
         ("car_paint", "surface", 25.0, 2048, 4, 5.0)
+    assert (s.atlas_max_cost, s.atlas_max_chart_area_mm2) == (1.5, 2500.0)
     rim = s.for_part("Rim_FL")
     assert (rim.material, rim.tangent_source, rim.mm_per_repeat) == ("brushed_aluminium", "surface_v", 25.0)
     assert s.for_part("door").material == "car_paint"
