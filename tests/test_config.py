@@ -613,8 +613,16 @@ def test_healing_section_and_overrides(tmp_path, cad_dir):
     ("healing:\n  angle_deg: 30\n", 4, "goes under 'tessellation:'"),
     ("healing:\n  jobs: 2\n", 4, "is a top-level key, not a healing one"),
     ("overrides:\n  - match: a*\n    sew_max_seconds: 3\n", 5, "sew_max_seconds"),
+    ("uv:\n  uv_mode: cubic\n", 4, "uv.uv_mode: 'cubic' is not a UV mode"),
+    ("uv:\n  tangent_source: z\n", 4, "uv.tangent_source: 'z' is not a tangent source"),
+    ("uv:\n  mm_per_repeat: 0\n", 4, "uv.mm_per_repeat: 0 is out of range (0, inf)"),
+    ("uv:\n  atlas_resolution: 8\n", 4, "uv.atlas_resolution: 8 is out of range [16, inf)"),
+    ("mm_per_repeat: 10\n", 3, "goes under 'uv:'"),
+    ("uv:\n  crease_deg: 10\n", 4, "goes under 'healing:'"),
+    ("uv:\n  material: car_paint\n", 4, "is a top-level key, not a uv one"),
+    ("overrides:\n  - match: a*\n    mm_per_repeat: 3\n", 5, "mm_per_repeat"),
 ])
-def test_bad_healing_values(tmp_path, cad_dir, body, line, message):
+def test_bad_healing_and_uv_values(tmp_path, cad_dir, body, line, message):
     p = write(tmp_path, job_text(body))
     msg = error(load_job, p)
     assert msg.startswith(f"{p}:{line}:"), msg
@@ -655,20 +663,3 @@ def test_uv_section_and_material_overrides(tmp_path, cad_dir):
     assert s.for_part("door").material == "car_paint"
     # --material is the last word: it replaces the per-part material too
     assert apply_cli(s, material="plain").for_part("Rim_FL").material == "plain"
-
-
-@pytest.mark.parametrize("body, line, message", [
-    ("uv:\n  uv_mode: cubic\n", 4, "uv.uv_mode: 'cubic' is not a UV mode"),
-    ("uv:\n  tangent_source: z\n", 4, "uv.tangent_source: 'z' is not a tangent source"),
-    ("uv:\n  mm_per_repeat: 0\n", 4, "uv.mm_per_repeat: 0 is out of range (0, inf)"),
-    ("uv:\n  atlas_resolution: 8\n", 4, "uv.atlas_resolution: 8 is out of range [16, inf)"),
-    ("mm_per_repeat: 10\n", 3, "goes under 'uv:'"),
-    ("uv:\n  crease_deg: 10\n", 4, "goes under 'healing:'"),
-    ("uv:\n  material: car_paint\n", 4, "is a top-level key, not a uv one"),
-    ("overrides:\n  - match: a*\n    mm_per_repeat: 3\n", 5, "mm_per_repeat"),
-])
-def test_bad_uv_values(tmp_path, cad_dir, body, line, message):
-    p = write(tmp_path, job_text(body))
-    msg = error(load_job, p)
-    assert msg.startswith(f"{p}:{line}:"), msg
-    assert message in msg, msg
