@@ -30,7 +30,8 @@ from .errors import PrepError
 REPORT_SCHEMA = """report.json:
 {
   "prep_version": str, "settings": {...the Settings in effect...},
-  "totals": {"files": int, "ok": int, "failed": int, "triangles": int, "seconds": float},
+  "totals": {"files": int, "ok": int, "failed": int, "triangles": int, "xatlas_seconds": float,
+             "uv_fallbacks": int, "seconds": float},
   "parts": [ one entry per input file:
     {"source": path, "output": path of the GLB or null, "status": "ok" | "failed",
      "error": one-line message or null,
@@ -449,6 +450,8 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
             "ok": sum(p["status"] == "ok" for p in parts),
             "failed": sum(p["status"] != "ok" for p in parts),
             "triangles": int(sum(p.get("triangles") or 0 for p in parts)),
+            "xatlas_seconds": float(sum(p.get("xatlas_seconds") or 0.0 for p in parts)),
+            "uv_fallbacks": int(sum(p.get("uv_fallbacks") or 0 for p in parts)),
             "seconds": time.perf_counter() - t0,
         },
         "parts": parts,

@@ -565,7 +565,7 @@ def test_jobs_do_not_change_a_byte(tmp_path):
     def stable(report_dir):
         r = json.loads((report_dir / "report.json").read_text(encoding="utf-8"))
         r["settings"].pop("jobs")
-        r["totals"].pop("seconds")
+        r["totals"].pop("seconds"), r["totals"].pop("xatlas_seconds")
         for p in r["parts"]:
             p.pop("seconds"), p.pop("seconds_by_stage")
             p["output"] = Path(p["output"]).name
