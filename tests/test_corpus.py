@@ -16,6 +16,10 @@ times are inflated; CPU is the sum over the worker processes), jobs=2:
                                                      bug22869_Spring.igs alone > 930 s CPU
                                                      in OCCT's mesher (killed, unfinished)
 
+Later, on an idle machine, with sewing, healing, re-measurement, the area check and surface
+UVs and tangents for every part: 0.2 mm in 157 to 173 s wall, 40 ok, 4.41 M triangles (the
+spring stops at its time budget, 106 s); the crack subset's plain run adds about 50 s.
+
 bug22869_Spring.igs dominates at every tolerance (one B-spline face takes ~100 s in
 BRepMesh with ControlSurfaceDeflection); PART_TIMEOUT_S caps it, so the module stays under
 ~10 minutes even where that file runs long. Set PREP_CORPUS_TOLERANCE_MM to try another.
