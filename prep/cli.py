@@ -195,7 +195,27 @@ def summary_table(report: dict) -> str:
              for r in rows]
     lines.insert(1, "-" * len(lines[0]))
     lines.insert(len(lines) - 1, "-" * len(lines[0]))
-    return "\n".join(lines)
+    return "\n".join(lines + _notes(report))
+
+
+def _notes(report: dict) -> list[str]:
+    """One line per thing the table cannot show: a bound that stopped sewing, an atlas
+    that fell back to surface UVs, a mesher message (refinement stopped, faces unmeshed,
+    a mesh over an untrimmed region)."""
+    out = []
+    for p in report["parts"]:
+        if p["status"] != "ok":
+            continue
+        name = Path(p["source"]).name
+        for m in p["meshes"]:
+            who = f"{name} / {m['name']}" if len(p["meshes"]) > 1 else name
+            if m["healing"]["sew_bound_hit"]:
+                out.append(f"note: {who}: not sewn: {m['healing']['sew_skipped']}")
+            if m["uv"]["fallback"]:
+                out.append(f"note: {who}: surface UVs instead of an atlas: {m['uv']['fallback_reason']}")
+            if m["message"]:
+                out.append(f"note: {who}: {m['message']}")
+    return out
 
 
 if __name__ == "__main__":

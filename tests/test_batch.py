@@ -620,6 +620,11 @@ def test_sewing_face_bound_is_reported(tmp_path):
     assert h["sew_bound_hit"] and not h["sewn"]
     assert p["sew_bound_hit"] and "max_faces" in p["sew_bound_hit"][0], p["sew_bound_hit"]
     assert h["brep_free_length_mm"] == h["brep_free_length_before_mm"]
+    # The summary under the table says so too, one line.
+    from prep.cli import summary_table
+
+    notes = [ln for ln in summary_table(_report(out)).splitlines() if ln.startswith("note:")]
+    assert notes == ["note: patches.igs: not sewn: face count over max_faces (9 > 3)"], notes
 
 
 def test_closed_parts_weld_closed_with_hard_edges(tmp_path):
