@@ -768,7 +768,8 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         message = ((message + "; " if message else "")
                    + f"{len(area_off)} faces meshed over an area unlike their trimmed B-rep face "
                    f"(worst: face {worst[0]}, mesh {worst[1]:.4g} mm2 against {worst[2]:.4g} mm2): "
-                   "OCCT ignored part of the trimming (e.g. an inner wire touching the outer one)")
+                   "OCCT's mesh does not follow the trimming there (e.g. an inner wire touching "
+                   "the outer one)")
     report = MeshReport(
         triangles=part.n_triangles,
         tolerance_mm=tol,
@@ -825,11 +826,13 @@ def _area_mismatch(faces, meshes, tol: float) -> list[tuple[int, float, float]]:
         # (relative precision 1e-4; 5x the cost, so only for suspects).
         BRepGProp.SurfaceProperties_s(face, props)
         brep_area = abs(float(props.Mass()))
-        if abs(mesh_area - brep_area) <= limit(brep_area):
+        # A zero or non-finite area is OCCT failing to integrate an invalid face
+        # (measured on trj3_s1-al), not evidence about the mesh.
+        if not (math.isfinite(brep_area) and brep_area > 0) or abs(mesh_area - brep_area) <= limit(brep_area):
             continue
         BRepGProp.SurfaceProperties_s(face, props, 1e-4, False)
         brep_area = abs(float(props.Mass()))
-        if abs(mesh_area - brep_area) > limit(brep_area):
+        if math.isfinite(brep_area) and brep_area > 0 and abs(mesh_area - brep_area) > limit(brep_area):
             out.append((i, mesh_area, brep_area))
     return out
 
