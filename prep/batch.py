@@ -103,13 +103,14 @@ def convert_file(source: str, output: str, settings) -> dict:
         # Sew every prototype before meshing any: sewing's time bound forks a child, and
         # a fork is only safe before OCCT's mesher has started its thread pool.
         t_s = time.perf_counter()
-        sewn = [_sew_prototype(proto, settings.for_part(proto.name), model.max_edge_tolerance_mm)
-                for proto in model.prototypes]
+        part_settings = [settings.for_part(proto.name) for proto in model.prototypes]
+        sewn = [_sew_prototype(proto, ps, model.max_edge_tolerance_mm)
+                for proto, ps in zip(model.prototypes, part_settings)]
         t_sew = time.perf_counter() - t_s
         parts, meshes = [], []
         t_mesh = t_measure = t_weld = t_uv = 0.0
-        for k, (proto, sew_info) in enumerate(zip(model.prototypes, sewn)):
-            part, mesh = _mesh_prototype(sew_info, settings.for_part(proto.name))
+        for k, (sew_info, ps) in enumerate(zip(sewn, part_settings)):
+            part, mesh = _mesh_prototype(sew_info, ps)
             t_mesh += mesh.pop("_seconds_mesh")
             t_measure += mesh.pop("_seconds_measure")
             t_weld += mesh["healing"]["weld_seconds"]
@@ -183,7 +184,7 @@ def convert_file(source: str, output: str, settings) -> dict:
 def _sew_prototype(proto, part_settings, file_tolerance_mm: float) -> dict:
     """Sew one prototype's faces (when its settings ask for it). Returns {"proto": the
     prototype to mesh, "sewn": the SewResult or None, "tolerance_mm": the healing
-    tolerance, "diagonal_mm": the loose bounding-box diagonal}."""
+    tolerance, "diagonal_mm": the bounding-box diagonal (`shape_diagonal`)}."""
     from .heal import default_sewing_tolerance, prototype_with_shape, sew
     from .tessellate import shape_diagonal
 

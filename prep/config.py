@@ -253,9 +253,6 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "name_codepage": _codepage,
     "validate_gltf": _flag,
 }
-_FLOAT_FIELDS = ("chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm",
-                 "max_seconds", "part_timeout_s", "sewing_tolerance_mm", "sew_max_seconds", "crease_deg",
-                 "mm_per_repeat", "uv_max_seconds", "atlas_max_cost", "atlas_max_chart_area_mm2")
 
 
 def _did_you_mean(word: str, known: Iterable[str]) -> str:
@@ -469,6 +466,12 @@ class Settings:
         return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
+# Which YAML scalars read as numbers of which kind, from the field types themselves (the
+# annotations are strings under `from __future__ import annotations`).
+_FLOAT_FIELDS = tuple(f.name for f in dataclasses.fields(Settings) if f.type in ("float", "float | None"))
+_INT_FIELDS = tuple(f.name for f in dataclasses.fields(Settings) if f.type == "int")
+
+
 def apply_cli(settings: Settings, /, **flags: object) -> Settings:
     """`settings` with the command-line values in `flags` (keyword = Settings field name)
     applied; None values are ignored, so argparse defaults of None mean "not given".
@@ -588,7 +591,7 @@ class _Doc:
         if (name in _FLOAT_FIELDS and isinstance(v, str) and node.style is None
                 and _FLOAT_12.fullmatch(v)):
             v = float(v)
-        if (name in ("max_triangles", "jobs") and isinstance(v, str) and node.style is None
+        if (name in _INT_FIELDS and isinstance(v, str) and node.style is None
                 and _FLOAT_12.fullmatch(v)):
             self.fail(node, keypath, f"expected an integer, got {v} (write the digits out, "
                       "e.g. 5_000_000)")

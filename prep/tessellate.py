@@ -44,7 +44,7 @@ from .cad import CadPrototype
 from .errors import TessellationError
 from .part import Part
 from .subdivide import boundary_edges, split_edges, unique_edges
-from .weld import merge_coincident
+from .weld import coincidence_eps, merge_coincident
 
 log = logging.getLogger(__name__)
 
@@ -390,8 +390,8 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
     see). A triangle is unchanged when all three corners match and face f had a triangle
     of exactly those vertices. Every other triangle (a corner moved by a crack weld, a
     vertex zipped in from the neighbouring face, a hole fill) is sampled afresh, each
-    sample's (u, v) guess that of the nearest vertex face f had. `faces` are the prototype's faces, indexed like
-    `triangle_face`. Why not a bound (measured + most moved): a T-junction vertex moves
+    sample's (u, v) guess that of the nearest vertex face f had. `faces` are the
+    prototype's faces, indexed like `triangle_face`. Why not a bound (measured + most moved): a T-junction vertex moves
     its triangle onto the exact edge, closer to the surface, and the bound would fail
     parts whose mesh in fact holds.
     """
@@ -400,7 +400,7 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
     m = len(after.triangles)
     if m == 0 or len(before.positions) == 0:
         return 0.0, 0
-    eps = 1e-9 * max(1.0, float(np.abs(before.positions).max()))
+    eps = coincidence_eps(before.positions)
     k = min(8, len(before.positions))
     _, near = cKDTree(before.positions).query(after.positions, k=k, distance_upper_bound=eps)
     near = near.reshape(len(after.positions), k)

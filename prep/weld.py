@@ -59,21 +59,7 @@ def edge_stats(positions: np.ndarray, triangles: np.ndarray, tol_mm: float) -> E
     collapse under the merge are ignored."""
     if len(triangles) == 0:
         return EdgeStats(0, 0.0, 0)
-    labels = merge_coincident(positions, tol_mm)
-    t = labels[triangles]
-    keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])
-    t = t[keep]
-    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
-    n = int(e.max()) + 1 if len(e) else 1
-    uniq, inverse, counts = np.unique(e[:, 0] * n + e[:, 1], return_inverse=True, return_counts=True)
-    open_mask = counts == 1
-    # Length of an open edge: take any original triangle edge that maps to it.
-    orig = np.concatenate([triangles[keep][:, [0, 1]], triangles[keep][:, [1, 2]], triangles[keep][:, [2, 0]]])
-    first = np.full(len(uniq), -1, dtype=np.int64)
-    first[inverse[::-1]] = np.arange(len(inverse))[::-1]
-    ends = orig[first[open_mask]]
-    length = float(np.linalg.norm(positions[ends[:, 0]] - positions[ends[:, 1]], axis=1).sum())
-    return EdgeStats(int(open_mask.sum()), length, int((counts > 2).sum()))
+    return _label_stats(positions, triangles, merge_coincident(positions, tol_mm))
 
 
 # =========================================================================== mesh healing
@@ -182,7 +168,8 @@ def _edge_keys(labels: np.ndarray, triangles: np.ndarray):
 
 
 def _label_stats(positions: np.ndarray, triangles: np.ndarray, labels: np.ndarray) -> EdgeStats:
-    """`edge_stats` for labels already computed (same counting rules)."""
+    """Open and non-manifold edges for labels already computed (`edge_stats` merges
+    the vertices first and calls this)."""
     if len(triangles) == 0:
         return EdgeStats(0, 0.0, 0)
     t = labels[triangles]
@@ -743,24 +730,11 @@ def _build_welded(part: Part, labels, lab_pos, cluster, crease_deg, keep_uv_seam
 
 # --------------------------------------------------------------------------- the stage
 
-def near_points(positions: np.ndarray, points: np.ndarray, max_distance_mm: float) -> np.ndarray:
-    """(n,) bool: positions within `max_distance_mm` of any of `points` ((k, 3))."""
-    return _Boundary(points, max_distance_mm).near(np.asarray(positions, dtype=np.float64), max_distance_mm)
-
-
-def boundary_length(part: Part, boundary_points: np.ndarray, max_distance_mm: float) -> float:
-    """Of the part's open length, mm, the edges along the B-rep's free boundary: both ends
-    within `max_distance_mm` of `boundary_points` ((k, 3) samples along the free edges,
-    `prep.heal.free_edge_points`) and the midpoint within that plus the chord sag."""
-    return _boundary_length(part, _labels(part), _Boundary(boundary_points, max_distance_mm))
-
-
 # --------------------------------------------------------------------------- small holes
 
 def _fill_small_holes(part: Part, labels: np.ndarray, boundary: _Boundary | None,
                       width_mm: float, max_edges: int = 16) -> tuple[Part, int]:
-    """Close thin holes of 3 to `max_edges` open crack edges (never B-rep boundary edges)
-    Returns (part, triangles added).
+    """Close thin holes of 3 to `max_edges` open crack edges (never B-rep boundary edges).
 
     Why: OCCT's mesh of a closed solid can still leave such holes where two faces
     discretise their shared edge differently (measured: nist_ctc_02, a 0.4 um edge in one

@@ -608,6 +608,7 @@ def test_healing_section_and_overrides(tmp_path, cad_dir):
     ("healing:\n  sewing_tolerance_mm: 0\n", 4, "healing.sewing_tolerance_mm: 0 is out of range (0, inf)"),
     ("healing:\n  sew: yes please\n", 4, "healing.sew: expected true or false"),
     ("healing:\n  sew_max_faces: 0\n", 4, "healing.sew_max_faces: 0 is out of range [1, inf)"),
+    ("healing:\n  sew_max_faces: 2e4\n", 4, "healing.sew_max_faces: expected an integer, got 2e4 (write the digits out"),
     ("tessellation:\n  crease_deg: 30\n", 4, "goes under 'healing:'"),
     ("crease_deg: 30\n", 3, "goes under 'healing:'"),
     ("healing:\n  angle_deg: 30\n", 4, "goes under 'tessellation:'"),
