@@ -10,6 +10,7 @@ only in `prep.gltf`.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,6 +68,17 @@ class Part:
                     self.triangles, self.triangle_face, self.face_colors, self.texcoord, self.tangent):
             if arr is not None:
                 arr.flags.writeable = False  # frozen means the arrays too
+
+    # The arrays with one row per vertex: what a re-indexing of the vertices must carry.
+    PER_VERTEX = ("positions", "normals", "surface_uv", "vertex_face", "texcoord", "tangent")
+
+    def gather_vertices(self, src: np.ndarray, **fields) -> Part:
+        """This part with vertex i a copy of vertex src[i] ((n',) int indices): every
+        per-vertex array gathered, except those given in `fields`, which replace theirs
+        (`triangles` too, where the re-indexing changes them)."""
+        out = {name: None if getattr(self, name) is None else np.ascontiguousarray(getattr(self, name)[src])
+               for name in self.PER_VERTEX if name not in fields}
+        return dataclasses.replace(self, **out, **fields)
 
     @property
     def n_faces(self) -> int:

@@ -83,13 +83,8 @@ class TangentSplit:
         """`part` with its vertices split as this says and `tangent` set (the texcoord,
         surface (u, v) and face of each copy are its source vertex's)."""
         assert len(part.positions) == self.n_input and len(tangent) == len(self.source)
-        return dataclasses.replace(
-            part,
-            positions=self.take(part.positions), normals=self.take(part.normals),
-            surface_uv=self.take(part.surface_uv), vertex_face=self.take(part.vertex_face),
-            triangles=self.triangles.copy(),
-            texcoord=None if part.texcoord is None else self.take(part.texcoord),
-            tangent=np.asarray(tangent, dtype=np.float32))
+        return part.gather_vertices(self.source, triangles=self.triangles.copy(),
+                                    tangent=np.asarray(tangent, dtype=np.float32))
 
 
 # --------------------------------------------------------------------------- helpers

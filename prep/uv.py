@@ -211,17 +211,11 @@ def _with_texcoord(part: Part, src: np.ndarray | None, texcoord: np.ndarray, **a
     """A new Part with `texcoord`, every per-vertex array gathered through `src` (output
     vertex -> input vertex; None for the same vertices) unless given in `arrays`. A
     tangent present on the input is dropped: it was made for other texcoords."""
-    fields = {}
-    if src is not None:
-        for name in ("positions", "normals", "surface_uv", "vertex_face"):
-            fields[name] = np.ascontiguousarray(getattr(part, name)[src])
-    fields.update(arrays)
     tc = np.ascontiguousarray(texcoord, dtype=np.float32)
     assert np.isfinite(tc).all(), "non-finite texcoords"
-    fields["texcoord"] = tc
-    if hasattr(part, "tangent"):
-        fields["tangent"] = None
-    return dataclasses.replace(part, **fields)
+    if src is None:
+        return dataclasses.replace(part, texcoord=tc, tangent=None, **arrays)
+    return part.gather_vertices(src, texcoord=tc, tangent=None, **arrays)
 
 
 def _empty(part: Part, settings: UVSettings, t0: float) -> tuple[Part, UVReport]:
