@@ -23,11 +23,9 @@ profiles:
     overrides:
       - match: [rim*, felge*, wheel*]
         chord_tolerance_mm: 0.01
-        material: brushed_aluminium
       - match: [body*, karosserie*, lack*, paint*]
         chord_tolerance_mm: 0.2
         max_edge_length_mm: null
-        material: car_paint
 
 tessellation:
   # Measured and refined per face: the tolerance is what the file gets, not a hint.
@@ -64,20 +62,38 @@ uv:
 # Matched against part (prototype) names, case-insensitively; the first match wins, and a
 # glob must match the whole name ("rim*" takes rim_FL, not front_rim).
 overrides:
-  # Polished rims show every facet in reflections; they are brushed aluminium (the NDF
-  # shader: UVs and tangents along the surface's u, the turning direction).
+  # Polished rims show every facet in reflections.
   - match: [rim*, felge*, wheel*]
     chord_tolerance_mm: 0.05
-    material: brushed_aluminium
   # Large painted panels: at the base tolerance they would eat most of the triangle
-  # budget, and their curvature is gentle enough that 0.2 mm does not show. Metallic
-  # paint: flakes need UVs (an atlas) and MikkTSpace tangents.
+  # budget, and their curvature is gentle enough that 0.2 mm does not show.
   - match: [body*, karosserie*, lack*, paint*]
     chord_tolerance_mm: 0.2
     max_edge_length_mm: null
-    material: car_paint
 
+# Which material each face gets (prep/materials.py has the presets: brushed_aluminium,
+# metallic_paint, chrome, plastic, glass, rubber, plain). The first rule that matches
+# wins; a rule's conditions (name, color, layer) must all hold. Names are globs against the
+# part's name and the names of the nodes that place it, case-insensitive; colours are the
+# CAD colour as sRGB '#rrggbb'; layers are the CAD layers (IGES levels by number).
+materials:
+  presets:
+    # Your own: any preset field over a base preset (see prep/materials.py, Preset).
+    tyre_rubber: {base: rubber, roughness: 0.85}
+  rules:
+    # Rims are brushed aluminium: the NDF shader, tangents along the turning direction.
+    - {name: ["*rim*", "*felge*", "*wheel*"], preset: brushed_aluminium}
+    # Paint: clear coat, flakes (an xatlas atlas and MikkTSpace tangents for them).
+    - {name: ["*body*", "*paint*", "*lack*", "*karosserie*"], preset: metallic_paint}
+    - {name: ["*tyre*", "*tire*", "*reifen*"], preset: tyre_rubber}
+    - {layer: ["*glas*", "*window*"], preset: glass}
+    # The catch-all ends the list: a plain PBR material in the CAD colour.
+    - {preset: plain}
+
+# null: the rules decide; a preset name here gives every part that material.
 material: null
+# glb: one binary file per part; gltf: JSON plus a .bin beside it.
+gltf_format: glb
 # OCCT already meshes each part with parallel threads and CI has 2 cores: more parts at
 # once would only oversubscribe them.
 jobs: 1

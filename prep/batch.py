@@ -11,6 +11,7 @@ must cost one file, not the batch.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import multiprocessing
@@ -33,7 +34,7 @@ REPORT_SCHEMA = """report.json:
   "totals": {"files": int, "ok": int, "failed": int, "triangles": int, "xatlas_seconds": float,
              "uv_fallbacks": int, "seconds": float},
   "parts": [ one entry per input file:
-    {"source": path, "output": path of the GLB or null, "status": "ok" | "failed",
+    {"source": path, "output": path of the .glb (or .gltf) or null, "status": "ok" | "failed",
      "error": one-line message or null,
      "triangles": int (stored, each prototype once), "triangles_drawn": int (with instances),
      "max_deviation_mm": float (measured on the written mesh: the triangles healing changed
@@ -47,12 +48,15 @@ REPORT_SCHEMA = """report.json:
      "tjunctions_fixed": int, "degenerate_removed": int,
      "sew_bound_hit": null or [why sewing was skipped: face count or time bound],
      "xatlas_seconds": float (all parts), "uv_fallbacks": int (parts that fell back to surface UVs),
-     "unit": file's length unit, "format": "step" | "iges", "material": preset or null,
+     "unit": file's length unit, "format": "step" | "iges",
+     "material": the preset that replaced the material rules (--material), or null,
+     "materials": [preset names the faces got, sorted],
      "bytes": {"POSITION": int, "NORMAL": int, "TEXCOORD_0": int, "TANGENT": int, "indices": int,
-               "json": int, "total": int},
+               "images": int (embedded PNG textures), "json": int, "total": int (file size;
+               .gltf + .bin together)},
      "seconds": float,
      "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "uv": s, "write": s},
-     "meshes": [per prototype: {"name", "triangles", "instances", "max_deviation_mm",
+     "meshes": [per prototype: {"name", "materials" (its faces' presets), "triangles", "instances", "max_deviation_mm",
                 "mesh_max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "guarantee",
                 "faces", "faces_refined", "faces_over", "faces_unmeasured",
                 "faces_area_mismatch" (faces whose mesh area is unlike the trimmed face's), "open_edges",
@@ -73,15 +77,15 @@ REPORT_SCHEMA = """report.json:
 }"""
 
 
-def output_names(files: list[Path]) -> list[str]:
-    """A unique GLB file name per input: the stem, disambiguated by a short hash of the
-    path where two inputs share a stem."""
+def output_names(files: list[Path], suffix: str = ".glb") -> list[str]:
+    """A unique output file name per input: the stem, disambiguated by a short hash of the
+    path where two inputs share a stem, plus `suffix` (".glb" or ".gltf")."""
     stems = [f.stem for f in files]
     names = []
     for f, stem in zip(files, stems):
         if stems.count(stem) > 1:
             stem = f"{stem}-{hashlib.sha256(str(f).encode()).hexdigest()[:8]}"
-        names.append(stem + ".glb")
+        names.append(stem + suffix)
     return names
 
 
@@ -89,7 +93,7 @@ def convert_file(source: str, output: str, settings) -> dict:
     """Convert one file (runs inside a worker). Never raises for bad data: the entry
     carries status "failed" and the one-line error."""
     from .cad import read_cad
-    from .gltf import write_glb
+    from .gltf import write_scene
     from .part import Scene
 
     t0 = time.perf_counter()
@@ -100,6 +104,11 @@ def convert_file(source: str, output: str, settings) -> dict:
         t_read = time.perf_counter() - t0
         instances = np.bincount([n.part for n in model.nodes if n.part is not None],
                                 minlength=len(model.prototypes))
+        # Material rules match a part by its own name and by the names it is placed under.
+        names = [[proto.name] for proto in model.prototypes]
+        for node in model.nodes:
+            if node.part is not None and node.name and node.name not in names[node.part]:
+                names[node.part].append(node.name)
         # Sew every prototype before meshing any: sewing's time bound forks a child, and
         # a fork is only safe before OCCT's mesher has started its thread pool.
         t_s = time.perf_counter()
@@ -107,10 +116,23 @@ def convert_file(source: str, output: str, settings) -> dict:
         sewn = [_sew_prototype(proto, ps, model.max_edge_tolerance_mm)
                 for proto, ps in zip(model.prototypes, part_settings)]
         t_sew = time.perf_counter() - t_s
-        parts, meshes = [], []
+        parts, meshes, materials, extras = [], [], [], []
         t_mesh = t_measure = t_weld = t_uv = 0.0
         for k, (sew_info, ps) in enumerate(zip(sewn, part_settings)):
-            part, mesh = _mesh_prototype(sew_info, ps)
+            presets = _face_presets(sew_info["proto"], tuple(names[k]), ps)
+            part, mesh = _mesh_prototype(sew_info, ps, presets)
+            index = []
+            for p in presets:
+                if p not in materials:
+                    materials.append(p)
+                index.append(materials.index(p))
+            part = dataclasses.replace(part, face_material=np.asarray(index, dtype=np.int32))
+            mesh["materials"] = sorted({p.name for p in presets})
+            extras.append({"prep": {"part": k, "source": os.path.basename(source),
+                                    "tolerance_mm": mesh["tolerance_mm"],
+                                    "max_deviation_mm": mesh["max_deviation_mm"],
+                                    "p99_deviation_mm": mesh["p99_deviation_mm"],
+                                    "guarantee": mesh["guarantee"], "version": __version__}})
             t_mesh += mesh.pop("_seconds_mesh")
             t_measure += mesh.pop("_seconds_measure")
             t_weld += mesh["healing"]["weld_seconds"]
@@ -127,11 +149,15 @@ def convert_file(source: str, output: str, settings) -> dict:
             "tolerance_mm": tolerance,
             "angle_deg": settings.angle_deg,
             "max_deviation_mm": worst_max,
-            "material": settings.material,
+            "chord_tolerance_mm": settings.chord_tolerance_mm,
+            "chord_tolerance_rel": settings.chord_tolerance_rel,
+            "materials": sorted({p.name for p in materials}),
         }
-        scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance)
+        scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance,
+                      materials=tuple(materials), part_extras=tuple(extras),
+                      mm_per_repeat=settings.mm_per_repeat, up_axis=settings.up_axis)
         t_w = time.perf_counter()
-        sizes = write_glb(scene, output)
+        sizes = write_scene(scene, output, fmt=settings.gltf_format)
         t_write = time.perf_counter() - t_w
         statuses = [m["guarantee"] for m in meshes]
         order = ["budget_triangles", "budget_time", "rounds", "stalled", "model_tolerance", "off", "met"]
@@ -164,6 +190,7 @@ def convert_file(source: str, output: str, settings) -> dict:
             "sew_bound_hit": sorted({h["sew_skipped"] for h in heal if h["sew_bound_hit"]}) or None,
             "xatlas_seconds": float(sum(m["uv"]["xatlas_seconds"] for m in meshes)),
             "uv_fallbacks": int(sum(m["uv"]["fallback"] for m in meshes)),
+            "materials": sorted({p.name for p in materials}),
             "bytes": sizes,
             "seconds_by_stage": {"read": t_read, "sew": t_sew, "mesh": t_mesh, "measure": t_measure,
                                  "weld": t_weld, "uv": t_uv, "write": t_write},
@@ -201,9 +228,23 @@ def _sew_prototype(proto, part_settings, file_tolerance_mm: float) -> dict:
     return info
 
 
-def _mesh_prototype(sew_info: dict, part_settings):
-    """Mesh, measure and heal one (sewn) prototype. Returns (Part, the report's mesh
-    entry with "_seconds_mesh" and "_seconds_measure" for the caller to pop)."""
+def _face_presets(proto, names: tuple[str, ...], part_settings) -> list:
+    """The `prep.materials.Preset` of each of the (sewn) prototype's faces, by the
+    material rules (or the `material` that replaces them)."""
+    rgb = []
+    for c in proto.face_colors:
+        if not np.isfinite(c).all():
+            c = proto.color
+        ok = c is not None and np.isfinite(c).all()
+        rgb.append(tuple(round(float(x), 6) for x in c[:3]) if ok else None)
+    layers = proto.face_layers or tuple(() for _ in proto.faces)
+    return part_settings.presets_of(names, rgb, list(layers))
+
+
+def _mesh_prototype(sew_info: dict, part_settings, presets: list):
+    """Mesh, measure and heal one (sewn) prototype; `presets` per face decide its UVs and
+    tangents. Returns (Part, the report's mesh entry with "_seconds_mesh" and
+    "_seconds_measure" for the caller to pop)."""
     from .heal import REASON_NO_FREE_EDGES, free_edge_points
     from .tessellate import mesh_prototype, remeasure_changed
     from .weld import edge_stats, heal_mesh
@@ -263,7 +304,7 @@ def _mesh_prototype(sew_info: dict, part_settings):
             "triangles_changed": 0, "changed_max_deviation_mm": 0.0, "remeasure_seconds": 0.0,
         })
     t_uv = time.perf_counter()
-    part, uv_entry = _surface_data(part, proto, part_settings)
+    part, uv_entry = _surface_data(part, proto, part_settings, presets)
     uv_entry["seconds"] = time.perf_counter() - t_uv
     # The triangles healing changed were measured again (remeasure_changed); the others
     # keep their samples. The max over both is what the written mesh holds (the samples of
@@ -292,13 +333,23 @@ def _mesh_prototype(sew_info: dict, part_settings):
 XATLAS_SECONDS_PER_TRIANGLE = 0.4e-3
 
 
-def _surface_data(part, proto, part_settings):
-    """Texture coordinates and tangent frames, only where the part's material samples a
-    texture (`prep.materials`). Returns (part, the report's "uv" entry)."""
+def _surface_data(part, proto, part_settings, presets: list):
+    """Texture coordinates and tangent frames, only where the part's materials sample a
+    texture or need a frame (`prep.materials`). Returns (part, the report's "uv" entry).
+
+    One part has one set of vertex data: where its faces have several presets, the one
+    on the most faces among those needing most decides (a paint part with a rubber seal
+    gets the paint's atlas; the seal's primitive then writes neither attribute)."""
     from .materials import needs
 
-    need = needs(part_settings.material, part_settings.tangent_source, part_settings.uv_mode)
-    entry = {"material": part_settings.material, "texcoord": need.texcoord, "tangent_source": None,
+    counts: dict = {}
+    for p in presets:
+        counts[p] = counts.get(p, 0) + 1
+    # Needing more (texcoord + tangent > tangent > nothing) wins, then the face count.
+    top = max(counts, key=lambda p: (p.needs.texcoord + p.needs.tangent, counts[p]), default=None)
+    need = needs(top, part_settings.tangent_source, part_settings.uv_mode)
+    names = sorted({p.name for p in presets})
+    entry = {"material": ", ".join(names) if names else None, "texcoord": need.texcoord, "tangent_source": None,
              "mode_used": None, "fallback": False, "fallback_reason": None, "xatlas_seconds": 0.0,
              "charts": None, "stretch_median": None, "stretch_p99": None, "mirrored_triangles": None,
              "vertices_before": len(part.positions), "vertices_after": len(part.positions),
@@ -398,7 +449,7 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     from multiprocessing.connection import wait
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    names = output_names(files)
+    names = output_names(files, "." + settings.gltf_format)
     pending = [(str(f), str(out_dir / n), settings) for f, n in zip(files, names)]
     pending.reverse()  # pop() from the end keeps the input order
     results: dict[str, dict] = {}

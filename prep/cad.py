@@ -42,7 +42,8 @@ from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 from OCP.TopTools import TopTools_IndexedMapOfShape
-from OCP.XCAFDoc import XCAFDoc_ColorTool, XCAFDoc_ColorType, XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
+from OCP.XCAFDoc import (XCAFDoc_ColorTool, XCAFDoc_ColorType, XCAFDoc_DocumentTool, XCAFDoc_LayerTool,
+                        XCAFDoc_ShapeTool)
 
 from .errors import CadReadError
 from .part import Node
@@ -72,6 +73,8 @@ class CadPrototype:
         faces: the shape's faces, deduplicated, in the order every later stage indexes them.
         face_colors: (n_faces, 4) float32 linear RGBA; NaN rows where a face has no colour.
         color: (4,) float32 linear RGBA of the part, or None.
+        face_layers: per face, the sorted names of the CAD layers (STEP presentation
+            layers, IGES levels) that hold it or a shape containing it; () where none.
     """
 
     name: str
@@ -79,6 +82,7 @@ class CadPrototype:
     faces: tuple
     face_colors: np.ndarray
     color: np.ndarray | None
+    face_layers: tuple[tuple[str, ...], ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -283,7 +287,7 @@ def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
     free = TDF_LabelSequence()
     shape_tool.GetFreeShapes(free)
     labels = [free.Value(i) for i in range(1, free.Length() + 1)]
-    builder = _TreeBuilder(Path(path).stem, codepage)
+    builder = _TreeBuilder(Path(path).stem, codepage, _layer_faces(doc, codepage))
     if fmt == "iges":
         # IGES has no product structure: a file of loose patches is one part to be sewn.
         builder.add_merged(labels)
@@ -322,9 +326,10 @@ def _file_unit(reader, fmt: str) -> str:
 class _TreeBuilder:
     """Walks XCAF labels into Nodes and de-duplicated prototypes."""
 
-    def __init__(self, stem: str, codepage: str):
+    def __init__(self, stem: str, codepage: str, layers=None):
         self.stem = stem
         self.codepage = codepage
+        self.layers = layers
         self.nodes: list[Node] = []
         self.roots: list[int] = []
         self.prototypes: list[CadPrototype] = []
@@ -372,12 +377,13 @@ class _TreeBuilder:
         key = (_label_key(label), None if color is None else tuple(np.round(color, 6)))
         if key not in self._proto_index:
             faces, face_colors = _faces_and_colors(shape, [label])
+            face_layers = _face_layer_names(faces, self.layers)
             if not faces:
                 # Wires, points, PMI presentation: nothing to render. Keep the node (its
                 # name may matter to the scene) without geometry.
                 self._proto_index[key] = None
             else:
-                self.prototypes.append(CadPrototype(name, shape, faces, face_colors, color))
+                self.prototypes.append(CadPrototype(name, shape, faces, face_colors, color, face_layers))
                 self._proto_index[key] = len(self.prototypes) - 1
         return self._new_node(instance_name or name, matrix, (), self._proto_index[key])
 
@@ -397,7 +403,8 @@ class _TreeBuilder:
             return
         known = [c for c in colors if c is not None]
         color = known[0] if known and all(np.allclose(c, known[0]) for c in known) else None
-        self.prototypes.append(CadPrototype(self.stem, compound, faces, face_colors, color))
+        self.prototypes.append(CadPrototype(self.stem, compound, faces, face_colors, color,
+                                            _face_layer_names(faces, self.layers)))
         self.roots.append(self._new_node(self.stem, np.eye(4), (), 0))
 
 
@@ -431,3 +438,55 @@ def _faces_and_colors(shape: TopoDS_Shape, labels) -> tuple[tuple, np.ndarray]:
             if j > 0:
                 colors[j - 1] = col
     return faces, colors
+
+
+def _layer_faces(doc: TDocStd_Document, codepage: str):
+    """(a map of every face some layer holds, the layer names of each map entry), or None
+    when the file has no layers.
+
+    XCAF attaches a layer to whichever label the file named (an assembly instance, a solid,
+    one face), so the layers are resolved down to faces once here. A layer on an instance
+    also holds the prototype's own faces (location removed): materials, which layers select,
+    belong to the prototype mesh all instances share.
+    """
+    tool = XCAFDoc_DocumentTool.LayerTool_s(doc.Main())
+    layer_labels = TDF_LabelSequence()
+    tool.GetLayerLabels(layer_labels)
+    if not layer_labels.Length():
+        return None
+    fmap = TopTools_IndexedMapOfShape()
+    names: list[set[str]] = []
+    for i in range(1, layer_labels.Length() + 1):
+        text = TCollection_ExtendedString()
+        if not tool.GetLayer(layer_labels.Value(i), text):
+            continue
+        name = decode_name(text.ToExtString(), codepage).strip()
+        if not name:
+            continue
+        shapes = TDF_LabelSequence()
+        XCAFDoc_LayerTool.GetShapesOfLayer_s(layer_labels.Value(i), shapes)
+        for k in range(1, shapes.Length() + 1):
+            shape = XCAFDoc_ShapeTool.GetShape_s(shapes.Value(k))
+            if shape.IsNull():
+                continue
+            for s in (shape, shape.Located(TopLoc_Location())):
+                sub = TopTools_IndexedMapOfShape()
+                TopExp.MapShapes_s(s, TopAbs_FACE, sub)
+                for j in range(1, sub.Extent() + 1):
+                    idx = fmap.Add(sub.FindKey(j))  # 1-based; an existing key keeps its index
+                    if idx > len(names):
+                        names.append(set())
+                    names[idx - 1].add(name)
+    return (fmap, names) if names else None
+
+
+def _face_layer_names(faces: tuple, layers) -> tuple[tuple[str, ...], ...]:
+    """Per face, the sorted names of the layers holding it (see `_layer_faces`)."""
+    if layers is None:
+        return tuple(() for _ in faces)
+    fmap, names = layers
+    out = []
+    for face in faces:
+        j = fmap.FindIndex(face)
+        out.append(tuple(sorted(names[j - 1])) if j > 0 else ())
+    return tuple(out)

@@ -42,7 +42,12 @@ def _tessellation_flags(p: argparse.ArgumentParser) -> None:
                    help="leave the mesh unwelded (no T-junction zipping or vertex merging)")
     p.add_argument("--crease", type=float, metavar="DEG",
                    help="split vertex normals where faces meet at more than DEG degrees")
-    p.add_argument("--material", metavar="PRESET", help="give every part this material preset")
+    p.add_argument("--material", metavar="PRESET",
+                   help="give every part this material preset, replacing the material rules "
+                        "(brushed_aluminium, metallic_paint, chrome, plastic, glass, rubber, plain, "
+                        "or one of the config's)")
+    p.add_argument("--format", choices=("glb", "gltf"), dest="gltf_format",
+                   help="glb (default): one binary file; gltf: JSON plus a .bin beside it")
     p.add_argument("--jobs", "-j", type=int, metavar="N", help="worker processes")
     p.add_argument("--part-timeout", type=float, metavar="S",
                    help="kill and fail a file whose conversion runs longer than S seconds")
@@ -75,7 +80,7 @@ _FLAG_NAMES = {"chord_tolerance_mm": "--tolerance", "chord_tolerance_rel": "--to
                "angle_deg": "--angle", "max_edge_length_mm": "--max-edge",
                "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material",
                "part_timeout_s": "--part-timeout", "sewing_tolerance_mm": "--sewing-tolerance",
-               "crease_deg": "--crease"}
+               "crease_deg": "--crease", "gltf_format": "--format"}
 
 
 def _cli_flags(args) -> dict:
@@ -93,6 +98,7 @@ def _cli_flags(args) -> dict:
         "sewing_tolerance_mm": args.sewing_tolerance,
         "weld": False if args.no_weld else None,
         "crease_deg": args.crease,
+        "gltf_format": args.gltf_format,
     }
 
 

@@ -59,6 +59,16 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
     part_timeout_s: 900          # per input file, s: a worker running longer is killed
     name_codepage: auto          # "auto" or a Python text codec (cp1252, shift_jis, ...)
     validate_gltf: false
+    gltf_format: glb             # glb | gltf (JSON + .bin)
+    up_axis: z                   # the CAD data's up axis (z | y); glTF is written Y-up
+    materials:                   # top level only (not in profiles)
+      presets:                   # the user's, over prep.materials.PRESETS
+        blue_paint: {base: metallic_paint, color: "#1030a0", specular_exponent: 90}
+      rules:                     # in order, the first that matches a face wins
+        - {name: ["*rim*", "*felge*"], preset: brushed_aluminium}  # part/instance names
+        - {color: "#101010", preset: rubber}     # CAD colour, sRGB (or [r, g, b] linear)
+        - {layer: "GLAS*", preset: glass}        # CAD layers (IGES levels by number)
+        - {preset: plain}                        # the catch-all, last
 
 Precedence, lowest first: the `Settings` defaults, `tessellation:` and the top-level keys,
 the chosen profile (a key it sets replaces the value below, an `overrides:` list the whole
@@ -91,7 +101,8 @@ import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from .errors import ConfigError, TessellationError
-from .materials import TANGENT_SOURCES
+from .materials import (DEFAULT_RULES, MODELS, PRESET_FIELDS, PRESETS, TANGENT_SOURCES, Preset, Rule,
+                        derive, parse_color)
 
 if TYPE_CHECKING:  # prep.tessellate imports OCP, which a config check should not need
     from .tessellate import MeshSettings
@@ -113,7 +124,9 @@ UV_KEYS = UV_OVERRIDES + ("mm_per_repeat", "atlas_resolution", "atlas_padding", 
 UV_MODES = ("atlas", "surface")
 # The YAML sections and the keys each holds; every other settings key is top-level.
 SECTIONS = {"tessellation": TESSELLATION_KEYS, "healing": HEALING_KEYS, "uv": UV_KEYS}
-TOP_SETTING_KEYS = ("overrides", "material", "jobs", "part_timeout_s", "name_codepage", "validate_gltf")
+TOP_SETTING_KEYS = ("overrides", "material", "jobs", "part_timeout_s", "name_codepage", "validate_gltf",
+                    "gltf_format", "up_axis")
+GLTF_FORMATS = ("glb", "gltf")
 _TOLERANCES = ("chord_tolerance_mm", "chord_tolerance_rel")
 
 # Bumped whenever the meaning of a field changes, so that old cache entries stop matching.
@@ -252,6 +265,8 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "part_timeout_s": lambda v: _number(v, 0, math.inf, high_open=True),
     "name_codepage": _codepage,
     "validate_gltf": _flag,
+    "gltf_format": lambda v: _choice(v, GLTF_FORMATS, "glTF format"),
+    "up_axis": lambda v: _choice(v, ("z", "y"), "up axis"),
 }
 
 
@@ -361,7 +376,16 @@ class Settings:
         atlas_max_chart_area_mm2: largest chart, mm^2, or None for no limit.
         uv_max_seconds: time bound on xatlas per part, s; past it the part falls back to
             surface UVs (reported).
-        material: material preset name; only recorded for now.
+        material: a preset name that replaces the material rules (for every part, or per
+            override for the parts it matches), or None to let the rules decide.
+        material_rules: `prep.materials.Rule`s in order; the first that matches a face
+            gives its preset (by part/instance name, CAD colour, CAD layer); faces no rule
+            matches get "plain".
+        presets: the user's presets (YAML `materials.presets`), added to the built-in
+            ones (`prep.materials.PRESETS`); a user preset may shadow a built-in one.
+        gltf_format: "glb" (one binary file) or "gltf" (JSON + one .bin beside it).
+        up_axis: the CAD data's up axis, "z" (CATIA, ICEM Surf, most CAD) or "y"; glTF's up
+            is +Y, so Z-up data is turned -90 degrees about X at the roots of the tree.
         jobs: parts converted in parallel, >= 1.
         part_timeout_s: wall-clock limit per input file, s, > 0: a file whose worker runs
             longer (OCCT can hang on bad data) is killed and reported as failed.
@@ -402,6 +426,10 @@ class Settings:
     name_codepage: str = "auto"
     overrides: tuple[Override, ...] = ()
     validate_gltf: bool = False
+    material_rules: tuple[Rule, ...] = DEFAULT_RULES
+    presets: tuple[Preset, ...] = ()
+    gltf_format: str = "glb"
+    up_axis: str = "z"
 
     def __post_init__(self):
         mm, rel = self.chord_tolerance_mm, self.chord_tolerance_rel
@@ -410,7 +438,8 @@ class Settings:
                               "(pass chord_tolerance_mm=None with chord_tolerance_rel)")
         if mm is None and rel is None:
             raise ConfigError("no chord tolerance: set chord_tolerance_mm or chord_tolerance_rel")
-        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "overrides"}
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
+                  if f.name not in ("overrides", "material_rules", "presets")}
         values = {k: v for k, v in values.items() if not (k in _TOLERANCES and v is None)}
         for name, v in _check_fields(values, "").items():
             object.__setattr__(self, name, v)
@@ -418,6 +447,35 @@ class Settings:
         if overrides is None or not all(isinstance(o, Override) for o in overrides):
             raise ConfigError(f"overrides: expected a sequence of Override, got {_describe(self.overrides)}")
         object.__setattr__(self, "overrides", overrides)
+        for name, kind in (("material_rules", Rule), ("presets", Preset)):
+            v = getattr(self, name)
+            if not (isinstance(v, (list, tuple)) and all(isinstance(x, kind) for x in v)):
+                raise ConfigError(f"{name}: expected a sequence of {kind.__name__}, got {_describe(v)}")
+            object.__setattr__(self, name, tuple(v))
+        known = self.preset_table()
+        asked = [("material", self.material)] + [
+            (f"override {o.match!r}: material", dict(o.fields).get("material")) for o in overrides] + [
+            (f"material rule {i + 1}: preset", r.preset) for i, r in enumerate(self.material_rules)]
+        for where, name in asked:
+            if name is not None and name not in known:
+                raise ConfigError(f"{where}: {_show(name)} is not a material preset"
+                                  + _did_you_mean(name, known) + f"; known: {', '.join(known)}")
+
+    def preset_table(self) -> dict[str, Preset]:
+        """Every preset by name: the built-in ones, then the user's over them."""
+        out = dict(PRESETS)
+        out.update({p.name: p for p in self.presets})
+        return out
+
+    def presets_of(self, names: tuple[str, ...], face_rgb: list, face_layers: list) -> list[Preset]:
+        """The preset of each face of a part (call on for_part()'s result): `material`
+        when set, else the first matching rule (`prep.materials.assign`)."""
+        from .materials import assign
+
+        table = self.preset_table()
+        if self.material is not None:
+            return [table[self.material]] * len(face_rgb)
+        return [table[n] for n in assign(self.material_rules, names, face_rgb, face_layers)]
 
     def for_part(self, name: str) -> Settings:
         """The settings for the part called `name`: the first override whose glob matches
@@ -460,6 +518,8 @@ class Settings:
             if f.name == "overrides":
                 # Order is kept: the first match wins, so it is part of the meaning.
                 v = [[o.match, dict(o.fields)] for o in v]
+            elif f.name in ("material_rules", "presets"):
+                v = [dataclasses.asdict(x) for x in v]
             payload[f.name] = v
         # json writes floats with repr() (shortest round-trip form): the text is stable.
         text = json.dumps(payload, sort_keys=True, separators=(",", ":"), allow_nan=False)
@@ -556,6 +616,7 @@ class _Doc:
     def __init__(self, label: str, loader: yaml.SafeLoader):
         self.label = label
         self.loader = loader
+        self.presets: dict[str, Preset] = dict(PRESETS)  # grows by the file's `materials.presets`
 
     def fail(self, node: Node | None, keypath: str, message: str) -> NoReturn:
         where = f"{self.label}:{node.start_mark.line + 1}" if node is not None else self.label
@@ -596,9 +657,13 @@ class _Doc:
             self.fail(node, keypath, f"expected an integer, got {v} (write the digits out, "
                       "e.g. 5_000_000)")
         try:
-            return _CHECKS[name](v)
+            v = _CHECKS[name](v)
         except _Invalid as err:
             self.fail(node, keypath, str(err))
+        if name == "material" and v is not None and v not in self.presets:
+            self.fail(node, keypath, f"{_show(v)} is not a material preset" + _did_you_mean(v, self.presets)
+                      + f"; known: {', '.join(self.presets)}")
+        return v
 
     def entries(self, node: Node, keypath: str, what: str = "a mapping",
                 _merging: tuple[int, ...] = ()) -> dict[str, tuple[Node, Node, bool]]:
@@ -769,12 +834,154 @@ def _globs(doc: _Doc, node: Node, keypath: str) -> list[str]:
     return out
 
 
+# Preset fields by kind, for checking YAML presets (ranges where a value outside makes
+# no physical sense).
+_UNIT_FIELDS = ("metallic", "roughness", "transmission", "clearcoat", "clearcoat_roughness",
+                "flake_coverage", "ambient", "diffuse")
+
+
+def _preset_value(doc: _Doc, node: Node, path: str, name: str, base_dir: str) -> object:
+    kind = PRESET_FIELDS[name]
+    if name == "model":
+        v = doc.scalar(node, path)
+        try:
+            return _choice(v, MODELS, "material model")
+        except _Invalid as err:
+            doc.fail(node, path, str(err))
+    if kind.startswith("tuple[float"):  # a colour: "#rrggbb" (sRGB) or [r, g, b] (linear)
+        if isinstance(node, ScalarNode):
+            v = doc.scalar(node, path)
+            if v is None and kind.endswith("None"):
+                return None
+            if not isinstance(v, str):
+                doc.fail(node, path, f"expected a colour '#rrggbb' or [r, g, b], got {_describe(v)}")
+            try:
+                return parse_color(v)
+            except ValueError as err:
+                doc.fail(node, path, str(err))
+        if not doc.is_a(node, SequenceNode, path) or len(node.value) != 3:
+            doc.fail(node, path, "expected a colour '#rrggbb' (sRGB) or [r, g, b] (linear, 0..1)")
+        out = []
+        for j, n in enumerate(node.value):
+            v = doc.scalar(n, f"{path}[{j}]")
+            try:
+                out.append(_number(float(v) if isinstance(v, str) and _FLOAT_12.fullmatch(v) else v,
+                                   0, 1, low_open=False))
+            except _Invalid as err:
+                doc.fail(n, f"{path}[{j}]", str(err))
+        return tuple(out)
+    v = doc.scalar(node, path)
+    if isinstance(v, str) and node.style is None and _FLOAT_12.fullmatch(v) and "float" in kind:
+        v = float(v)
+    try:
+        if name == "ndf_texture":
+            if v is None:
+                return None
+            if not isinstance(v, str) or not v.strip():
+                raise _Invalid(f"expected the path of a PNG, got {_describe(v)}")
+            full = os.path.normpath(os.path.join(base_dir, os.path.expanduser(v)))
+            if not os.path.isfile(full):
+                raise _Invalid(f"{_show(v)} does not exist (resolved to {full})")
+            return full
+        if kind == "int":
+            return _count(v, 8)
+        if name == "ior":
+            return _number(v, 1, 3, low_open=False, nullable=True)
+        if name == "specular_exponent":
+            return _number(v, 0, 256, low_open=False)
+        if name in _UNIT_FIELDS:
+            return _number(v, 0, 1, low_open=False)
+        if name in ("ndf_sigma_t", "ndf_sigma_b"):
+            return _number(v, 0, 1)
+        if name == "ndf_angle_deg":
+            return _number(v, -360, 360, low_open=False)
+        if name in ("environment_scale", "specular"):
+            return _number(v, 0, math.inf, low_open=False, high_open=True)
+        return _number(v, 0, math.inf, high_open=True)
+    except _Invalid as err:
+        doc.fail(node, path, str(err))
+
+
+def _materials(doc: _Doc, node: Node, base_dir: str) -> dict[str, object]:
+    """{"presets": ..., "material_rules": ...} from the `materials:` section."""
+    entries = doc.entries(node, "materials")
+    doc.check_keys(entries, ("presets", "rules"), "materials")
+    out: dict[str, object] = {}
+    table = dict(PRESETS)
+    if "presets" in entries:
+        user = []
+        for name, (kn, vn, _) in doc.entries(entries["presets"][1], "materials.presets").items():
+            path = f"materials.presets.{name}"
+            fields = doc.entries(vn, path, "a mapping of preset fields")
+            doc.check_keys(fields, ("base",) + tuple(PRESET_FIELDS), path)
+            base = DEFAULT_PRESET_NAME
+            if "base" in fields:
+                base = doc.scalar(fields["base"][1], f"{path}.base")
+                if base not in table:
+                    doc.fail(fields["base"][1], f"{path}.base", f"{_show(base)} is not a preset"
+                             + _did_you_mean(str(base), table) + f"; known: {', '.join(table)}")
+            values = {k: _preset_value(doc, v, _join(path, k), k, base_dir)
+                      for k, (_, v, _) in fields.items() if k != "base"}
+            preset = derive(name, table[base], values)
+            table[name] = doc.presets[name] = preset
+            user.append(preset)
+        out["presets"] = tuple(user)
+    if "rules" in entries:
+        kn, vn, _ = entries["rules"]
+        if not doc.is_a(vn, SequenceNode, "materials.rules") or not vn.value:
+            doc.fail(vn, "materials.rules", "expected a non-empty list of rules "
+                     "({name: globs, color: ..., layer: globs, preset: NAME}, a catch-all last)")
+        rules = []
+        for i, item in enumerate(vn.value):
+            path = f"materials.rules[{i}]"
+            fields = doc.entries(item, path, "a mapping (name/color/layer conditions and a preset)")
+            doc.check_keys(fields, ("name", "color", "color_tolerance", "layer", "preset"), path)
+            if rules and rules[-1].catch_all:
+                doc.fail(item, path, f"never used: rule {i - 1} before it has no condition and matches "
+                         "everything (the catch-all must be the last rule)")
+            if "preset" not in fields:
+                doc.fail(item, path, "missing 'preset' (the material preset this rule gives)")
+            preset = doc.scalar(fields["preset"][1], f"{path}.preset")
+            if preset not in table:
+                doc.fail(fields["preset"][1], f"{path}.preset", f"{_show(preset)} is not a preset"
+                         + _did_you_mean(str(preset), table) + f"; known: {', '.join(table)}")
+            kw: dict[str, object] = {}
+            if "name" in fields:
+                kw["names"] = tuple(_globs(doc, fields["name"][1], f"{path}.name"))
+            if "layer" in fields:
+                kw["layers"] = tuple(_globs(doc, fields["layer"][1], f"{path}.layer"))
+            if "color" in fields:
+                cn = fields["color"][1]
+                # One colour ("#rrggbb" or [r, g, b]) or a list of them.
+                many = (isinstance(cn, SequenceNode) and cn.value
+                        and (isinstance(cn.value[0], SequenceNode)
+                             or isinstance(doc.scalar(cn.value[0], path), str)))
+                items = cn.value if many else [cn]
+                kw["colors"] = tuple(_preset_value(doc, c, f"{path}.color", "color", base_dir)
+                                     for c in items)
+            if "color_tolerance" in fields:
+                tn = fields["color_tolerance"][1]
+                try:
+                    kw["color_tolerance"] = _number(doc.scalar(tn, f"{path}.color_tolerance"), 0, 1,
+                                                    low_open=False)
+                except _Invalid as err:
+                    doc.fail(tn, f"{path}.color_tolerance", str(err))
+            rules.append(Rule(preset, **kw))
+        out["material_rules"] = tuple(rules)
+    return out
+
+
+DEFAULT_PRESET_NAME = "plain"
+
+
 def _build_settings(doc: _Doc, top, profile: str | None, allowed_top: tuple[str, ...],
                     elsewhere: dict[str, str]) -> tuple[Settings, str | None]:
     """Settings from the top-level entries and the chosen profile (the caller's, else the
     file's `profile:`). Every profile is checked, chosen or not."""
     doc.check_keys(top, allowed_top, "", elsewhere)
     base: dict[str, object] = {}
+    if "materials" in top:
+        base.update(_materials(doc, top["materials"][1], os.path.dirname(os.path.abspath(doc.label))))
     for section, keys in SECTIONS.items():
         if section not in top:
             continue
@@ -840,7 +1047,7 @@ def load_settings(path: str | os.PathLike, *, profile: str | None = None) -> Set
     job_hint = "belongs in a job file (load_job); this file is read as settings only"
     elsewhere = _elsewhere()
     elsewhere.update(inputs=job_hint, output=job_hint)
-    settings, _ = _build_settings(doc, top, profile, tuple(SECTIONS) + ("profile", "profiles")
+    settings, _ = _build_settings(doc, top, profile, tuple(SECTIONS) + ("profile", "profiles", "materials")
                                   + TOP_SETTING_KEYS, elsewhere)
     return settings
 
@@ -851,7 +1058,7 @@ def load_job(path: str | os.PathLike, *, profile: str | None = None) -> Job:
     file's `profile:`. Raises ConfigError, before any work."""
     doc, top, root = _read(path)
     elsewhere = _elsewhere()
-    settings, chosen = _build_settings(doc, top, profile, ("inputs", "output") + tuple(SECTIONS)
+    settings, chosen = _build_settings(doc, top, profile, ("inputs", "output", "materials") + tuple(SECTIONS)
                                   + ("profile", "profiles") + TOP_SETTING_KEYS, elsewhere)
     base = os.path.dirname(os.path.abspath(path))
     for key in ("inputs", "output"):

@@ -1,9 +1,11 @@
-"""Write a `Scene` as one binary glTF 2.0 file (.glb) for real-time viewers.
+"""Write a `Scene` as glTF 2.0 for real-time viewers: one .glb, or .gltf + .bin.
 
-In:  a `prep.part.Scene`: millimetres, 4x4 column-vector node matrices, linear RGBA colours.
-Out: one .glb file, written atomically and byte-for-byte reproducibly, and a dict of its
-     byte counts {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "json", "total"}
-     (accessor data without alignment padding; the padded JSON chunk; the file size).
+In:  a `prep.part.Scene`: millimetres, 4x4 column-vector node matrices, linear RGBA colours,
+     per-face material presets (`prep.materials`).
+Out: the file(s), written atomically and byte-for-byte reproducibly, and a dict of byte
+     counts {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "images", "json",
+     "total"} (accessor and image data without alignment padding; the padded JSON chunk;
+     the file size, both files for .gltf).
 Units: metres in the file, as glTF requires. Vertex positions are float32 relative to each
 part's own origin (its bounding-box centre rounded to whole millimetres), and that offset is
 folded into the translation of every node that places the part.
@@ -18,16 +20,23 @@ Layout of the file:
     glTF can store at all is such a product (glTF requires `matrix` to be decomposable to
     TRS), so `matrix` is never written; sheared, projective or singular transforms raise
     `PrepError`.
-  * one mesh per referenced `Part` (name = part name), shared by every node placing it; one
-    primitive per distinct colour in the part, in order of first appearance; one material per
-    distinct colour across the file, named by its sRGB hex (#rrggbb, #rrggbbaa when
-    translucent).
+  * Z-up scenes (`scene.up_axis`, CAD's convention) are turned -90 degrees about X at the
+    roots, since glTF's up is +Y.
+  * one mesh per referenced `Part` (name = part name, extras = its provenance), shared by
+    every node placing it; one primitive per distinct (colour, material preset) in the part,
+    in order of first appearance; one material per distinct pair across the file, named by
+    the preset and the sRGB hex ("metallic_paint #8a0b0b"; a plain material by the hex
+    alone, #rrggbbaa when translucent).
   * per primitive: POSITION and NORMAL (float32) of just the vertices it uses, TEXCOORD_0
-    and TANGENT only where the part carries them, indices uint16 when they fit, else
-    uint32; each in its own 4-byte aligned buffer view of the one buffer.
+    and TANGENT only where the part carries them and the primitive's material uses them
+    (`Preset.needs`), indices uint16 when they fit, else uint32; each in its own 4-byte
+    aligned buffer view of the one buffer.
+  * materials: the core pbrMetallicRoughness fallback always; KHR_materials_clearcoat,
+    _anisotropy, _ior, _transmission and KHR_texture_transform where a preset uses them;
+    PREP_materials_shading (prep/schema/) for prep's renderer. All in extensionsUsed, none
+    in extensionsRequired. Textures are PNG in buffer views, each image written once.
   * `asset.extras` = `scene.extras` updated by the `extras` argument (provenance and
     settings belong to the asset, not to a scene a viewer may rename); omitted when empty.
-  * no extensions.
 
 The writer is hand-rolled on numpy + json + struct rather than trimesh's exporter, which
 controls neither instancing, per-part origins, uint16 indices nor byte-identical output.
@@ -37,6 +46,7 @@ The document and the binary buffer are built in memory first (`_build`), so addi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -107,14 +117,26 @@ class _Builder:
         self.nodes: list[dict] = []
         self.chunks: list[bytes] = []
         self.length = 0
-        self.counts = {"POSITION": 0, "NORMAL": 0, "TEXCOORD_0": 0, "TANGENT": 0, "indices": 0}
-        self._material_index: dict[tuple[float, ...], int] = {}
+        self.counts = {"POSITION": 0, "NORMAL": 0, "TEXCOORD_0": 0, "TANGENT": 0, "indices": 0,
+                       "images": 0}
+        self.images: list[dict] = []
+        self.textures: list[dict] = []
+        self.samplers: list[dict] = []
+        self.extensions: set[str] = set()
+        self.mm_per_repeat = 100.0
+        self._texture_index: dict[tuple, int] = {}
+        self._image_index: dict[bytes, int] = {}
+        self._png_cache: dict[tuple, bytes] = {}
+        self._sampler_index: dict[tuple, int] = {}
+        self._material_index: dict[tuple, int] = {}
         self._material_names: set[str] = set()
         self._mesh_of_part: dict[int, tuple[int | None, np.ndarray]] = {}
 
-    def add_view(self, data: np.ndarray, target: int, kind: str) -> int:
-        raw = data.tobytes()
-        view = {"buffer": 0, "byteLength": len(raw), "target": target}
+    def add_view(self, data: np.ndarray | bytes, target: int | None, kind: str) -> int:
+        raw = data if isinstance(data, bytes) else data.tobytes()
+        view = {"buffer": 0, "byteLength": len(raw)}
+        if target is not None:  # image views have none: the spec forbids a target there
+            view["target"] = target
         if self.length:
             view["byteOffset"] = self.length
         self.buffer_views.append(view)
@@ -134,31 +156,62 @@ class _Builder:
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
-    def material(self, rgba: tuple[float, float, float, float]) -> int:
-        index = self._material_index.get(rgba)
+    def material(self, rgba: tuple[float, float, float, float], preset=None) -> int:
+        """The glTF material for a CAD colour under a preset (None: plain, in the colour)."""
+        from .materials import PRESETS
+
+        preset = preset or PRESETS["plain"]
+        rgb = tuple(rgba[:3]) if preset.color is None else tuple(float(c) for c in preset.color)
+        look = (preset, rgb + (rgba[3],))
+        index = self._material_index.get(look)
         if index is None:
-            name = base = _hex_name(rgba)
+            hexname = _hex_name(look[1])
+            name = base = hexname if preset.name == "plain" else f"{preset.name} {hexname}"
             k = 1
             while name in self._material_names:  # colours closer than 1/255 share a hex
                 k += 1
                 name = f"{base}-{k}"
             self._material_names.add(name)
-            self.materials.append(_material(rgba, name))
-            index = self._material_index[rgba] = len(self.materials) - 1
+            self.materials.append(_material(self, preset, look[1], name))
+            index = self._material_index[look] = len(self.materials) - 1
+        return index
+
+    def texture(self, png: bytes, sampler: tuple[int, int, int, int]) -> int:
+        """Index of a texture of these PNG bytes with this sampler (magFilter, minFilter,
+        wrapS, wrapT); equal ones are written once."""
+        digest = hashlib.sha256(png).digest()
+        key = (digest, sampler)
+        index = self._texture_index.get(key)
+        if index is None:
+            image = self._image_index.get(digest)
+            if image is None:
+                self.images.append({"bufferView": self.add_view(png, None, "images"),
+                                    "mimeType": "image/png"})
+                image = self._image_index[digest] = len(self.images) - 1
+            if sampler not in self._sampler_index:
+                self._sampler_index[sampler] = len(self.samplers)
+                self.samplers.append(dict(zip(("magFilter", "minFilter", "wrapS", "wrapT"), sampler)))
+            self.textures.append({"sampler": self._sampler_index[sampler], "source": image})
+            index = self._texture_index[key] = len(self.textures) - 1
         return index
 
     def mesh(self, scene: Scene, part_index: int) -> tuple[int | None, np.ndarray]:
         """(mesh index or None when the part has no triangles left, part origin in mm)."""
         if part_index not in self._mesh_of_part:
             assert 0 <= part_index < len(scene.parts), f"node references part {part_index}"
-            self._mesh_of_part[part_index] = _add_mesh(self, scene.parts[part_index])
+            extras = scene.part_extras[part_index] if scene.part_extras else None
+            self._mesh_of_part[part_index] = _add_mesh(self, scene.parts[part_index],
+                                                       scene.materials, extras)
         return self._mesh_of_part[part_index]
 
 
 def _build(scene: Scene, extras: dict | None) -> tuple[dict, list[bytes], dict]:
     """The glTF JSON document (buffer without uri), the binary chunks, the byte counts."""
     b = _Builder()
-    roots = [_add_node_tree(b, scene, r) for r in scene.roots]
+    b.mm_per_repeat = float(scene.mm_per_repeat)
+    assert scene.up_axis in ("y", "z"), scene.up_axis
+    roots = [_add_node_tree(b, scene, r, _Z_UP_TO_Y_UP if scene.up_axis == "z" else None)
+             for r in scene.roots]
 
     asset: dict = {"generator": f"prep {__version__}", "version": "2.0"}
     merged = {**scene.extras, **(extras or {})}
@@ -171,9 +224,13 @@ def _build(scene: Scene, extras: dict | None) -> tuple[dict, list[bytes], dict]:
 
     doc: dict = {"asset": asset, "scene": 0, "scenes": [{"nodes": roots} if roots else {}]}
     for key, values in (("nodes", b.nodes), ("meshes", b.meshes), ("materials", b.materials),
+                        ("textures", b.textures), ("images", b.images), ("samplers", b.samplers),
                         ("accessors", b.accessors), ("bufferViews", b.buffer_views)):
         if values:
             doc[key] = values
+    if b.extensions:
+        # Used, never required: every material keeps a complete core fallback.
+        doc["extensionsUsed"] = sorted(b.extensions)
     if b.length:
         doc["buffers"] = [{"byteLength": b.length}]
     return doc, b.chunks, b.counts
@@ -186,8 +243,14 @@ def _json_bytes(doc: dict) -> bytes:
     return text.encode("utf-8", errors="replace")
 
 
-def _add_node_tree(b: _Builder, scene: Scene, root: int) -> int:
-    """Emit the subtree under scene node `root` in preorder; return its glTF index."""
+# CAD is Z-up, glTF Y-up: (x, y, z) -> (x, z, -y), a rotation of -90 degrees about X.
+# Its entries are exactly 0 and +-1, so folding it into a root's matrix rounds nothing.
+_Z_UP_TO_Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
+
+
+def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None = None) -> int:
+    """Emit the subtree under scene node `root` in preorder; return its glTF index. `up`
+    (4x4), where given, is applied to the root before its own matrix."""
     # Iterative, so deep assemblies can't hit Python's recursion limit.
     out_root = -1
     stack: list[tuple[int, int | None, tuple[int, ...]]] = [(root, None, ())]
@@ -198,6 +261,8 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int) -> int:
         node = scene.nodes[i]
         matrix = np.asarray(node.matrix, dtype=np.float64)
         assert matrix.shape == (4, 4), matrix.shape
+        if parent is None and up is not None:
+            matrix = up @ matrix
         what = f"node {i} ({node.name!r})" if node.name else f"node {i}"
         out: dict = {}
         if node.name:
@@ -299,7 +364,8 @@ def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- meshes
 
 
-def _add_mesh(b: _Builder, part: Part) -> tuple[int | None, np.ndarray]:
+def _add_mesh(b: _Builder, part: Part, materials: tuple = (),
+              extras: dict | None = None) -> tuple[int | None, np.ndarray]:
     tris = np.asarray(part.triangles, dtype=np.int64)
     tri_face = np.asarray(part.triangle_face)
     n_vertices = len(part.positions)
@@ -325,8 +391,12 @@ def _add_mesh(b: _Builder, part: Part) -> tuple[int | None, np.ndarray]:
     # Rounded so that the origin, hence the float32 data, doesn't wobble with the last bits.
     origin = np.round((lo + hi) / 2) + 0.0
 
-    # Colours are resolved and made unique per B-rep face (few) rather than per triangle.
-    keys, face_group = np.unique(_face_colors(part), axis=0, return_inverse=True)
+    # Colours (and materials) are resolved and made unique per B-rep face (few) rather
+    # than per triangle.
+    face_mat = (np.full(part.n_faces, -1.0, dtype=np.float32) if part.face_material is None
+                else np.asarray(part.face_material, dtype=np.float32))
+    keys, face_group = np.unique(np.column_stack([_face_colors(part), face_mat]), axis=0,
+                                 return_inverse=True)
     group = face_group.reshape(-1)[tri_face]
     present, first = np.unique(group, return_index=True)
     appearance = present[np.argsort(first, kind="stable")]  # primitives in order of first use
@@ -348,31 +418,35 @@ def _add_mesh(b: _Builder, part: Part) -> tuple[int | None, np.ndarray]:
         pos = ((p_mm - origin) * MM_TO_M).astype("<f4")
         nrm = _unit_normals(np.asarray(part.normals)[used], p_mm, local)
         idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
-        rgba = tuple(_f32_float(v) for v in keys[g])
+        rgba = tuple(_f32_float(v) for v in keys[g][:4])
+        preset = None if keys[g][4] < 0 else materials[int(keys[g][4])]
+        # What the primitive's material samples decides which attributes it gets; a part
+        # without materials writes what it carries.
+        want = preset.needs if preset is not None else None
         attributes = {
             "POSITION": b.add_accessor(pos, _ARRAY_BUFFER, "POSITION",
                                        min=[float(v) for v in pos.min(axis=0)],
                                        max=[float(v) for v in pos.max(axis=0)]),
             "NORMAL": b.add_accessor(nrm, _ARRAY_BUFFER, "NORMAL"),
         }
-        # Written only where the part carries them: a material that samples no texture
-        # gets neither (prep.batch decides).
-        if part.texcoord is not None:
+        if part.texcoord is not None and (want is None or want.texcoord):
             uv = np.asarray(part.texcoord, dtype=np.float64)[used]
             if not np.isfinite(uv).all():
                 raise PrepError(f"part {part.name!r} has non-finite texture coordinates")
             attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), _ARRAY_BUFFER, "TEXCOORD_0")
-        if part.tangent is not None:
+        if part.tangent is not None and (want is None or want.tangent):
             attributes["TANGENT"] = b.add_accessor(_tangents(np.asarray(part.tangent)[used], nrm),
                                                    _ARRAY_BUFFER, "TANGENT")
         primitives.append({
             "attributes": attributes,
             "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices"),
-            "material": b.material(rgba),
+            "material": b.material(rgba, preset),
         })
     mesh: dict = {"primitives": primitives}
     if part.name:
         mesh["name"] = part.name
+    if extras:
+        mesh["extras"] = extras
     b.meshes.append(mesh)
     return len(b.meshes) - 1, origin
 
@@ -444,18 +518,178 @@ def _hex_name(rgba: tuple[float, float, float, float]) -> str:
     return name + f"{int(round(255 * rgba[3])):02x}" if rgba[3] < 1 else name
 
 
-def _material(rgba: tuple[float, float, float, float], name: str) -> dict:
-    """The one place materials are made (clearcoat etc. extensions will hook in here)."""
-    material: dict = {
-        "name": name,
-        "pbrMetallicRoughness": {"baseColorFactor": list(rgba), "metallicFactor": 0.0,
-                                 "roughnessFactor": 0.5},
-    }
+_NEAREST, _LINEAR, _LINEAR_MIPMAP_LINEAR = 9728, 9729, 9987
+_CLAMP, _REPEAT = 33071, 10497
+# Lookups indexed by dot products must not wrap around at 0 and 1; surface detail tiles.
+_LOOKUP = (_LINEAR, _LINEAR, _CLAMP, _CLAMP)
+_TILED = (_LINEAR, _LINEAR_MIPMAP_LINEAR, _REPEAT, _REPEAT)
+# Flakes are single texels: magnified they stay crisp sparkles, not blurred blobs.
+_FLAKES = (_NEAREST, _LINEAR_MIPMAP_LINEAR, _REPEAT, _REPEAT)
+_FLAKE_TEXELS = 128
+_PEEL_TEXELS = 128
+_LUT_TEXELS = 64
+
+
+def _num(v: float) -> float:
+    """Six significant digits: derived factors need no more, and the JSON stays readable."""
+    return float(f"{float(v):.6g}") + 0.0
+
+
+def _rgb(values) -> list[float]:
+    return [_num(v) for v in values]
+
+
+def _png(b: _Builder, kind: str, *args) -> bytes:
+    """The PNG of one of prep's procedural textures (`prep.textures`), made once per file."""
+    from . import textures
+
+    key = (kind,) + args
+    if key not in b._png_cache:
+        if kind == "ndf":
+            size, sigma_t, sigma_b, angle = args
+            texel, _ = textures.ndf_gaussian(size, sigma_t, sigma_b, angle)
+            png = textures.encode_png(texel, bits=16)
+        elif kind == "ndf_file":
+            with open(args[0], "rb") as fh:
+                png = fh.read()
+        elif kind == "lut":
+            png = textures.encode_png(textures.linear_to_srgb8(textures.paint_lut(args[0], _LUT_TEXELS)))
+        elif kind == "flakes":
+            coverage, spread = args
+            png = textures.encode_png(textures.normals_to_rgb8(
+                textures.flake_normals(_FLAKE_TEXELS, coverage, spread)))
+        else:
+            png = textures.encode_png(textures.normals_to_rgb8(
+                textures.orange_peel_normals(_PEEL_TEXELS, args[0])))
+        b._png_cache[key] = png
+    return b._png_cache[key]
+
+
+def _ndf_scale(preset, png: bytes) -> float:
+    """D = scale * texel with D integrating to 1 over the unit disk of (H.T, H.B)."""
+    if preset.ndf_texture is None:
+        from .textures import ndf_gaussian
+
+        return ndf_gaussian(preset.ndf_size, preset.ndf_sigma_t, preset.ndf_sigma_b,
+                            preset.ndf_angle_deg)[1]
+    from .textures import decode_png
+
+    texel = decode_png(png)
+    if texel.ndim == 3:
+        texel = texel[..., :3].mean(axis=-1)
+    n_rows, n_cols = texel.shape
+    y, x = np.meshgrid((np.arange(n_rows) + 0.5) * 2 / n_rows - 1,
+                       (np.arange(n_cols) + 0.5) * 2 / n_cols - 1, indexing="ij")
+    integral = float((texel * (x * x + y * y < 1)).sum() * (2 / n_rows) * (2 / n_cols))
+    if not integral > 0:
+        raise PrepError(f"the NDF texture {preset.ndf_texture} is black inside the unit disk",
+                        path=preset.ndf_texture)
+    return 1.0 / integral
+
+
+def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name: str) -> dict:
+    """The glTF material of `preset` in colour `rgba` (linear): the core PBR fallback, the
+    KHR extensions the preset uses, and `PREP_materials_shading` for prep's renderer
+    (prep/schema/PREP_materials_shading.md)."""
+    from .materials import anisotropy_of
+
+    pbr: dict = {"baseColorFactor": _rgb(rgba), "metallicFactor": _num(preset.metallic),
+                 "roughnessFactor": _num(preset.roughness)}
+    ext: dict = {}
+    material: dict = {"name": name, "pbrMetallicRoughness": pbr}
+    if preset.model == "ndf":
+        roughness, strength, rotation = anisotropy_of(preset)
+        pbr["roughnessFactor"] = _num(roughness)
+        ext["KHR_materials_anisotropy"] = {"anisotropyStrength": _num(strength),
+                                           "anisotropyRotation": _num(rotation)}
+        if preset.ndf_texture is None:
+            png = _png(b, "ndf", preset.ndf_size, preset.ndf_sigma_t, preset.ndf_sigma_b,
+                       preset.ndf_angle_deg)
+        else:
+            png = _png(b, "ndf_file", preset.ndf_texture)
+        color = np.asarray(rgba[:3])
+        ndf = {"texture": {"index": b.texture(png, _LOOKUP)}, "scale": _num(_ndf_scale(preset, png)),
+               "f0": _rgb(preset.f0 if preset.f0 is not None else color),
+               "ambient": _rgb(color * preset.ambient), "diffuse": _rgb(color * preset.diffuse),
+               "specular": _rgb([preset.specular] * 3)}
+        if preset.ndf_texture is None:
+            ndf.update(sigmaT=_num(preset.ndf_sigma_t), sigmaB=_num(preset.ndf_sigma_b))
+        ext["PREP_materials_shading"] = {"model": "ndf", "ndf": ndf}
+    elif preset.model == "paint":
+        peel_tiling = b.mm_per_repeat / preset.orange_peel_mm
+        flake_tiling = b.mm_per_repeat / (preset.flake_size_mm * _FLAKE_TEXELS)
+        peel = b.texture(_png(b, "peel", preset.orange_peel_deg), _TILED)
+        flakes = b.texture(_png(b, "flakes", preset.flake_coverage, preset.flake_spread_deg), _FLAKES)
+        lut = b.texture(_png(b, "lut", tuple(rgba[:3])), _LOOKUP)
+        ext["KHR_materials_clearcoat"] = {
+            "clearcoatFactor": _num(preset.clearcoat),
+            "clearcoatRoughnessFactor": _num(preset.clearcoat_roughness),
+            "clearcoatNormalTexture": {"index": peel, "texCoord": 0, "extensions": {
+                "KHR_texture_transform": {"scale": [_num(peel_tiling)] * 2}}},
+        }
+        b.extensions.add("KHR_texture_transform")
+        ior = preset.ior if preset.ior is not None else 1.5
+        ext["PREP_materials_shading"] = {"model": "paint", "paint": {
+            "baseColorLUT": {"index": lut},
+            "specularColor": _rgb([1.0] * 3), "specularExponent": _num(preset.specular_exponent),
+            "flakeNormalTexture": {"index": flakes, "texCoord": 0},
+            "flakeTiling": _num(flake_tiling), "flakeSize_mm": _num(preset.flake_size_mm),
+            "flakeCoverage": _num(preset.flake_coverage), "flakeColor": _rgb([0.8] * 3),
+            "flakeExponent": _num(preset.flake_exponent),
+            "flakeFadeStart_m": _num(preset.flake_fade_start_m),
+            "flakeFadeEnd_m": _num(preset.flake_fade_end_m),
+            "clearcoatF0": _num(((ior - 1) / (ior + 1)) ** 2),
+            "orangePeelTexture": {"index": peel, "texCoord": 0},
+            "orangePeelTiling": _num(peel_tiling),
+            "environmentScale": _num(preset.environment_scale),
+        }}
+    elif preset.clearcoat > 0:
+        ext["KHR_materials_clearcoat"] = {"clearcoatFactor": _num(preset.clearcoat),
+                                          "clearcoatRoughnessFactor": _num(preset.clearcoat_roughness)}
+    if preset.transmission > 0:
+        ext["KHR_materials_transmission"] = {"transmissionFactor": _num(preset.transmission)}
+    if preset.ior is not None and preset.ior != 1.5:  # 1.5 is glTF's value without it
+        ext["KHR_materials_ior"] = {"ior": _num(preset.ior)}
     if rgba[3] < 1:
         material["alphaMode"] = "BLEND"
+    if ext:
+        material["extensions"] = ext
+        b.extensions.update(ext)
     return material
 
 
 # --------------------------------------------------------------------------- files
 
 
+def write_gltf(scene: Scene, path: str | os.PathLike, *, extras: dict | None = None) -> dict:
+    """Write `scene` as `path` (.gltf JSON) plus `path` with suffix .bin beside it; return
+    byte counts as `write_glb` does ("total" is both files together).
+
+    The .bin is written first and the .gltf last, each atomically, so a .gltf that exists
+    always finds its buffer; a failure on the .gltf removes the .bin it just wrote.
+    """
+    from urllib.parse import quote
+
+    path = Path(path)
+    doc, chunks, counts = _build(scene, extras)
+    bin_path = path.with_suffix(".bin")
+    wrote_bin = False
+    if chunks:
+        doc["buffers"][0]["uri"] = quote(bin_path.name)  # a URI: spaces and % escaped
+        write_atomically(bin_path, chunks, what="glTF buffer")
+        wrote_bin = True
+    json_bytes = _json_bytes(doc)
+    try:
+        write_atomically(path, [json_bytes], what="glTF")
+    except BaseException:
+        if wrote_bin:
+            bin_path.unlink(missing_ok=True)
+        raise
+    return dict(counts, json=len(json_bytes), total=len(json_bytes) + sum(len(c) for c in chunks))
+
+
+def write_scene(scene: Scene, path: str | os.PathLike, *, fmt: str = "glb",
+                extras: dict | None = None) -> dict:
+    """`write_glb` or `write_gltf` by `fmt` ("glb" or "gltf")."""
+    assert fmt in ("glb", "gltf"), fmt
+    return (write_glb if fmt == "glb" else write_gltf)(scene, path, extras=extras)

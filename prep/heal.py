@@ -409,4 +409,6 @@ def prototype_with_shape(proto: CadPrototype, sewn) -> CadPrototype:
     colors = np.full((len(faces), 4), np.nan, dtype=np.float32)
     ok = (origin >= 0) & (origin < len(proto.face_colors))
     colors[ok] = proto.face_colors[origin[ok]]
-    return CadPrototype(proto.name, shape, faces, colors, proto.color)
+    layers = tuple(proto.face_layers[o] if k and proto.face_layers else ()
+                   for o, k in zip(origin.tolist(), ok.tolist()))
+    return CadPrototype(proto.name, shape, faces, colors, proto.color, layers)

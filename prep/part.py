@@ -39,6 +39,8 @@ class Part:
             per texture repeat), or None where no material of the part samples a texture.
         tangent: (n, 4) float32, glTF TANGENT: xyz unit and orthogonal to the normal, w = +1
             or -1 the bitangent's sign (`prep.tangents`), or None where none is needed.
+        face_material: (n_faces,) int32 index of each face's material in `Scene.materials`,
+            or None: then every face gets a plain material in its CAD colour.
     """
 
     name: str
@@ -52,6 +54,7 @@ class Part:
     color: np.ndarray | None = None
     texcoord: np.ndarray | None = None
     tangent: np.ndarray | None = None
+    face_material: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.positions)
@@ -64,8 +67,9 @@ class Part:
         assert self.face_colors.ndim == 2 and self.face_colors.shape[1] == 4
         assert self.texcoord is None or self.texcoord.shape == (n, 2), self.texcoord.shape
         assert self.tangent is None or self.tangent.shape == (n, 4), self.tangent.shape
-        for arr in (self.positions, self.normals, self.surface_uv, self.vertex_face,
-                    self.triangles, self.triangle_face, self.face_colors, self.texcoord, self.tangent):
+        assert self.face_material is None or self.face_material.shape == (len(self.face_colors),)
+        for arr in (self.positions, self.normals, self.surface_uv, self.vertex_face, self.triangles,
+                    self.triangle_face, self.face_colors, self.texcoord, self.tangent, self.face_material):
             if arr is not None:
                 arr.flags.writeable = False  # frozen means the arrays too
 
@@ -119,6 +123,13 @@ class Scene:
         unit: the length unit the file was written in ("mm", "inch", "m", ...); the data is
             already converted to mm.
         extras: provenance and settings to carry into the output (JSON-serialisable).
+        materials: the `prep.materials.Preset`s that `Part.face_material` indexes.
+        part_extras: per part, a JSON-serialisable dict written as its mesh's extras
+            (provenance: part id, tolerance asked, deviation measured), or () for none.
+        mm_per_repeat: mm of surface per TEXCOORD_0 unit (`prep.uv`), which sets the
+            tiling of the materials' textures.
+        up_axis: which axis of the data is up: "z" (CAD's convention) makes the glTF writer
+            turn the roots -90 degrees about X, since glTF's up is +Y; "y" writes as is.
     """
 
     source: str
@@ -127,3 +138,7 @@ class Scene:
     parts: tuple[Part, ...]
     unit: str = "mm"
     extras: dict = field(default_factory=dict)
+    materials: tuple = ()
+    part_extras: tuple = ()
+    mm_per_repeat: float = 100.0
+    up_axis: str = "y"

@@ -38,7 +38,6 @@ from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, PrepError  # noqa
 SAMPLES = REPO / "sample_cad"
 COARSE = "0.5"  # mm
 CORNERS = ("FL", "FR", "RL", "RR")
-SILVER = (0.80, 0.80, 0.82)
 RED = (0.50, 0.02, 0.03)
 TYRE_BLACK = (0.04, 0.04, 0.045)
 GUARANTEES = {"met", "model_tolerance", "budget_triangles", "budget_time", "rounds", "stalled", "off"}
@@ -295,7 +294,11 @@ def test_wheels_instances_share_meshes(wheels):
 def test_wheels_colours(wheels):
     doc = wheels["doc"]
     mesh_of = {doc["meshes"][n["mesh"]]["name"]: n["mesh"] for n in doc["nodes"] if "mesh" in n}
-    for name, want in (("rim", SILVER), ("body", RED), ("tyre", TYRE_BLACK)):
+    # The default material rules make the rim brushed aluminium, which has its own colour
+    # (aluminium's reflectance); paint and the plain tyre keep the CAD colour.
+    from prep.materials import PRESETS
+
+    for name, want in (("rim", PRESETS["brushed_aluminium"].color), ("body", RED), ("tyre", TYRE_BLACK)):
         colors = mesh_colors(doc, mesh_of[name])
         assert colors, name
         for c in colors:
@@ -306,9 +309,10 @@ def test_wheels_colours(wheels):
 def test_wheels_in_metres(wheels):
     lo, hi = world_bbox_m(wheels["doc"])
     size = hi - lo
+    # glTF is Y-up: the CAD's Z (up) becomes +Y, its Y becomes -Z.
     assert abs(size[0] - 4.0) < 0.002, size  # 4 m long, X along the car
-    assert 1.5 < size[1] < 2.5 and 1.0 < size[2] < 1.5, size
-    assert abs(lo[2]) < 0.002, lo  # ground at z = 0 (the tyres touch it)
+    assert 1.0 < size[1] < 1.5 and 1.5 < size[2] < 2.5, size
+    assert abs(lo[1]) < 0.002, lo  # ground at y = 0 (the tyres touch it)
     extras = wheels["doc"]["asset"].get("extras", {})
     assert extras.get("unit") in ("m", "metre", "meter"), extras
 
@@ -651,15 +655,16 @@ def _primitives(path):
 
 
 def test_materials_decide_texcoords_and_tangents(tmp_path, validator):
-    """A part whose material samples a texture gets TEXCOORD_0 and TANGENT (brushed
-    aluminium: surface u direction; car paint: MikkTSpace from the atlas); a part without
-    such a material gets neither. The frames meet glTF's definition within 1e-3, and the
+    """A part whose material needs a tangent frame gets TANGENT (brushed aluminium: the
+    surface u direction, and no TEXCOORD_0: its NDF is indexed by the half vector), one
+    whose material samples a texture by UV gets both (metallic paint: MikkTSpace from the
+    atlas); a part without such a material gets neither. The frames meet glTF's definition within 1e-3, and the
     report gives the xatlas time and the fallbacks."""
     cfg = tmp_path / "c.yaml"
     cfg.write_text(
         "overrides:\n"
         "  - match: rim*\n    material: brushed_aluminium\n"
-        "  - match: body*\n    material: car_paint\n", encoding="utf-8")
+        "  - match: body*\n    material: metallic_paint\n", encoding="utf-8")
     out = tmp_path / "out"
     srcs = [str(SAMPLES / n) for n in ("rim.step", "body_panel.step", "patches.igs")]
     assert main(["batch", *srcs, "-o", str(out), "-c", str(cfg), "--tolerance", COARSE, "-q"]) == 0
@@ -667,6 +672,7 @@ def test_materials_decide_texcoords_and_tangents(tmp_path, validator):
     check_report_schema(report)
     by = {Path(p["source"]).name: p for p in report["parts"]}
     expect = {"rim.step": "surface_u", "body_panel.step": "atlas", "patches.igs": None}
+    texcoord = {"rim.step": False, "body_panel.step": True, "patches.igs": False}
     for name, source in expect.items():
         p = by[name]
         (m,) = p["meshes"]
@@ -674,16 +680,17 @@ def test_materials_decide_texcoords_and_tangents(tmp_path, validator):
         prims = _primitives(p["output"])
         for prim in prims:
             assert ("TANGENT" in prim["attributes"]) == (source is not None), name
-            assert ("TEXCOORD_0" in prim["attributes"]) == (source is not None), name
+            assert ("TEXCOORD_0" in prim["attributes"]) == texcoord[name], name
         if source is None:
             assert p["bytes"]["TANGENT"] == p["bytes"]["TEXCOORD_0"] == 0
             continue
         errs = m["uv"]["frame_errors"]
         assert errs["finite"] and errs["count"] == m["uv"]["vertices_after"], (name, errs)
         assert max(errs["max_length_error"], errs["max_normal_dot"], errs["max_w_error"]) <= 1e-3, (name, errs)
-        assert m["uv"]["mode_used"] in ("atlas", "surface") and not m["uv"]["fallback"], m["uv"]
+        assert m["uv"]["mode_used"] in (("atlas", "surface") if texcoord[name] else (None,)), m["uv"]
+        assert not m["uv"]["fallback"], m["uv"]
         assert p["uv_fallbacks"] == 0 and p["xatlas_seconds"] >= 0
-    assert by["body_panel.step"]["xatlas_seconds"] > 0  # car paint: atlas mode by default
+    assert by["body_panel.step"]["xatlas_seconds"] > 0  # paint: atlas mode by default
     reports = validator([by[n]["output"] for n in expect])
     for path, r in reports.items():
         assert r["numErrors"] == 0 and r["numWarnings"] == 0, (path, r["messages"][:5])

@@ -124,7 +124,7 @@ def test_error_text_matches_the_documented_example(tmp_path, cad_dir):
     ("tessellation:\n  chord_tolerence_mm: 0.1\n", 4,
      "tessellation: unknown key 'chord_tolerence_mm' (did you mean 'chord_tolerance_mm'?)"),
     ("jbos: 2\n", 3, "unknown key 'jbos' (did you mean 'jobs'?)"),
-    ("zzz: 2\n", 3, "unknown key 'zzz' (known keys: inputs, output, tessellation"),
+    ("zzz: 2\n", 3, "unknown key 'zzz' (known keys: inputs, output, materials, tessellation"),
     ("angle_deg: 20\n", 3, "'angle_deg' goes under 'tessellation:' (or in a profile)"),
     ("tessellation:\n  jobs: 2\n", 4, "tessellation: 'jobs' is a top-level key, not a tessellation one"),
     ("profiles:\n  draft:\n    angle_dge: 30\n", 5,
@@ -341,11 +341,11 @@ def test_precedence_defaults_tessellation_profile_cli(tmp_path, cad_dir):
           angle_deg: 30
           max_seconds: 60
         jobs: 2
-        material: alu_brushed
+        material: brushed_aluminium
         """))
     s = load_job(p).settings
     assert (s.chord_tolerance_mm, s.angle_deg, s.max_seconds, s.jobs) == (0.2, 25.0, 60.0, 3)
-    assert (s.max_triangles, s.guarantee, s.material) == (5_000_000, True, "alu_brushed")
+    assert (s.max_triangles, s.guarantee, s.material) == (5_000_000, True, "brushed_aluminium")
     assert isinstance(s.max_seconds, float)
 
     final = load_job(p, profile="final")
@@ -511,10 +511,10 @@ def test_mesh_algos_are_the_tessellators():
 # --------------------------------------------------------------------------- key
 
 def test_key_is_stable_across_processes():
-    s = Settings(chord_tolerance_mm=None, chord_tolerance_rel=0.001, material="paint",
+    s = Settings(chord_tolerance_mm=None, chord_tolerance_rel=0.001, material="metallic_paint",
                  overrides=(Override("rim*", (("chord_tolerance_mm", 0.05),)),))
     code = ("from prep.config import Settings, Override; print(Settings(chord_tolerance_mm=None, "
-            "chord_tolerance_rel=0.001, material='paint', "
+            "chord_tolerance_rel=0.001, material='metallic_paint', "
             "overrides=(Override('rim*', (('chord_tolerance_mm', 0.05),)),)).key())")
     keys = set()
     for seed in ("0", "12345"):
@@ -620,7 +620,7 @@ def test_healing_section_and_overrides(tmp_path, cad_dir):
     ("uv:\n  atlas_resolution: 8\n", 4, "uv.atlas_resolution: 8 is out of range [16, inf)"),
     ("mm_per_repeat: 10\n", 3, "goes under 'uv:'"),
     ("uv:\n  crease_deg: 10\n", 4, "goes under 'healing:'"),
-    ("uv:\n  material: car_paint\n", 4, "is a top-level key, not a uv one"),
+    ("uv:\n  material: metallic_paint\n", 4, "is a top-level key, not a uv one"),
     ("overrides:\n  - match: a*\n    mm_per_repeat: 3\n", 5, "mm_per_repeat"),
 ])
 def test_bad_healing_and_uv_values(tmp_path, cad_dir, body, line, message):
@@ -641,7 +641,7 @@ def test_healing_cli_flags():
 
 def test_uv_section_and_material_overrides(tmp_path, cad_dir):
     p = write(tmp_path, job_text("""
-        material: car_paint
+        material: metallic_paint
         uv:
           uv_mode: surface
           mm_per_repeat: 25
@@ -657,10 +657,10 @@ def test_uv_section_and_material_overrides(tmp_path, cad_dir):
         """))
     s = load_job(p).settings
     assert (s.material, s.uv_mode, s.mm_per_repeat, s.atlas_resolution, s.atlas_padding, s.uv_max_seconds) == \
-        ("car_paint", "surface", 25.0, 2048, 4, 5.0)
+        ("metallic_paint", "surface", 25.0, 2048, 4, 5.0)
     assert (s.atlas_max_cost, s.atlas_max_chart_area_mm2) == (1.5, 2500.0)
     rim = s.for_part("Rim_FL")
     assert (rim.material, rim.tangent_source, rim.mm_per_repeat) == ("brushed_aluminium", "surface_v", 25.0)
-    assert s.for_part("door").material == "car_paint"
+    assert s.for_part("door").material == "metallic_paint"
     # --material is the last word: it replaces the per-part material too
     assert apply_cli(s, material="plain").for_part("Rim_FL").material == "plain"

@@ -327,7 +327,8 @@ def test_atlas_time_bound_falls_back_to_surface(rim, rim_atlas, fraction):
     # time) took the bound, well under what xatlas needs here (margins for a shared
     # machine: the timing is the wall clock's).
     waited = rep.seconds - ref_rep.seconds
-    assert limit <= waited < limit + 0.5 * (rim_atlas[1].xatlas_seconds - limit) + 0.3
+    # The lower margin: the two surface-mode runs subtracted here vary under load.
+    assert 0.9 * limit <= waited < limit + 0.5 * (rim_atlas[1].xatlas_seconds - limit) + 0.3
     # The output is the surface mode's.
     assert np.array_equal(out.texcoord, ref.texcoord) and np.array_equal(out.triangles, ref.triangles)
     assert abs(np.median(edge_ratios(out, MM)) - 1) < 0.01
