@@ -1,13 +1,14 @@
 # make run   : create .venv, install, convert sample_cad/ with configs/nightly.yaml into out/
 # make test  : install what the tests need (Python packages, npm gltf-validator), run pytest
 # make samples: regenerate sample_cad/ from its script
+# make bench : install the bench extras (cascadio, meshoptimizer, matplotlib), run bench/*.py
 
 PY      ?= python3.11
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: run test samples clean
+.PHONY: run test samples clean bench
 
 $(BIN)/python:
 	@command -v $(PY) >/dev/null 2>&1 || { echo "make: $(PY) not found; set PY=/path/to/python3.11"; exit 2; }
@@ -18,10 +19,17 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
-.tools/.installed: prep/validator/package.json prep/validator/package-lock.json
+# Chromium is order-only (after the |): a missing binary is still installed, but its
+# mtime never makes the npm tools reinstall.
+.tools/.installed: prep/validator/package.json prep/validator/package-lock.json | /usr/bin/chromium
 	@command -v npm >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq nodejs npm; }
 	mkdir -p .tools && cp prep/validator/package.json prep/validator/package-lock.json .tools/ && npm ci --prefix .tools --no-audit --no-fund
 	touch $@
+
+# Debian's Chromium, the browser tests/test_viewer.py drives through playwright-core
+# (Playwright's own browser download is not used).
+/usr/bin/chromium:
+	@test -x $@ || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; }
 
 run: $(STAMP)
 	$(BIN)/prep nightly configs/nightly.yaml
@@ -31,6 +39,15 @@ test: $(STAMP) .tools/.installed
 
 samples: $(STAMP)
 	$(BIN)/python sample_cad/make_samples.py
+
+# Each script prints its table at the end and writes bench/results/; niced, since the
+# sweep is long and the machine shared. The corpus parts skip when ../shared is absent.
+bench: $(STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[bench]'
+	nice -n 10 $(BIN)/python bench/mesh_algo.py
+	nice -n 10 $(BIN)/python bench/cracks.py
+	nice -n 10 $(BIN)/python bench/tradeoff.py
+	nice -n 10 $(BIN)/python bench/lod.py
 
 clean:
 	rm -rf out .pytest_cache
