@@ -94,6 +94,21 @@ materials:
 material: null
 # glb: one binary file per part; gltf: JSON plus a .bin beside it.
 gltf_format: glb
+# Coarser levels of detail per part (MSFT_lod), as fractions of the full triangle count;
+# each level's measured Hausdorff error is in the report. [] writes none.
+lods: [0.5, 0.1]
+# Preview pictures of every output (out/previews/), shown in out/report.html.
+preview_images: true
+preview_width: 640
+preview_height: 480
+report_html: true
+# Unchanged inputs are not converted again (out/.prep-cache); --force rebuilds.
+cache: true
+# local: `jobs` processes here; dask: a Dask cluster (scheduler: tcp://host:8786).
+executor: local
+scheduler: null
+# Per worker process; a file needing more fails alone. null: no limit.
+memory_limit_mb: null
 # OCCT already meshes each part with parallel threads and CI has 2 cores: more parts at
 # once would only oversubscribe them.
 jobs: 1

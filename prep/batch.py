@@ -16,6 +16,7 @@ import hashlib
 import json
 import multiprocessing
 import os
+import re
 import signal
 import time
 import traceback
@@ -31,11 +32,13 @@ from .errors import PrepError
 REPORT_SCHEMA = """report.json:
 {
   "prep_version": str, "settings": {...the Settings in effect...},
-  "totals": {"files": int, "ok": int, "failed": int, "triangles": int, "xatlas_seconds": float,
+  "totals": {"files": int, "ok": int, "failed": int, "cached": int (unchanged since the last
+             run, not converted again), "triangles": int, "xatlas_seconds": float,
              "uv_fallbacks": int, "seconds": float},
   "parts": [ one entry per input file:
     {"source": path, "output": path of the .glb (or .gltf) or null, "status": "ok" | "failed",
-     "error": one-line message or null,
+     "error": one-line message or null, "cached": bool (this entry is the last run's: the
+         input, the settings and prep are unchanged, and so is the output),
      "triangles": int (stored, each prototype once), "triangles_drawn": int (with instances),
      "max_deviation_mm": float (measured on the written mesh: the triangles healing changed
          are measured again), "p99_deviation_mm": float (worst prototype's p99),
@@ -55,8 +58,10 @@ REPORT_SCHEMA = """report.json:
                "images": int (embedded PNG textures), "json": int, "total": int (file size;
                .gltf + .bin together)},
      "seconds": float,
-     "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "uv": s, "write": s},
-     "meshes": [per prototype: {"name", "materials" (its faces' presets), "triangles", "instances", "max_deviation_mm",
+     "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "uv": s, "lod": s,
+                          "write": s},
+     "meshes": [per prototype: {"name", "materials" (its faces' presets), "lods" (per level: ratio,
+                triangles, hausdorff_mm to the full mesh, screen_coverage, seconds), "triangles", "instances", "max_deviation_mm",
                 "mesh_max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "guarantee",
                 "faces", "faces_refined", "faces_over", "faces_unmeasured",
                 "faces_area_mismatch" (faces whose mesh area is unlike the trimmed face's), "open_edges",
@@ -116,8 +121,8 @@ def convert_file(source: str, output: str, settings) -> dict:
         sewn = [_sew_prototype(proto, ps, model.max_edge_tolerance_mm)
                 for proto, ps in zip(model.prototypes, part_settings)]
         t_sew = time.perf_counter() - t_s
-        parts, meshes, materials, extras = [], [], [], []
-        t_mesh = t_measure = t_weld = t_uv = 0.0
+        parts, meshes, materials, extras, lods = [], [], [], [], []
+        t_mesh = t_measure = t_weld = t_uv = t_lod = 0.0
         for k, (sew_info, ps) in enumerate(zip(sewn, part_settings)):
             presets = _face_presets(sew_info["proto"], tuple(names[k]), ps)
             part, mesh = _mesh_prototype(sew_info, ps, presets)
@@ -128,6 +133,15 @@ def convert_file(source: str, output: str, settings) -> dict:
                 index.append(materials.index(p))
             part = dataclasses.replace(part, face_material=np.asarray(index, dtype=np.int32))
             mesh["materials"] = sorted({p.name for p in presets})
+            levels = []
+            if settings.lods and part.n_triangles:
+                from .lod import build_lods
+
+                t_l = time.perf_counter()
+                levels = build_lods(part, settings.lods)
+                t_lod += time.perf_counter() - t_l
+            lods.append(tuple((level, info.screen_coverage) for level, info in levels))
+            mesh["lods"] = [asdict(info) for _, info in levels]
             extras.append({"prep": {"part": k, "source": os.path.basename(source),
                                     "tolerance_mm": mesh["tolerance_mm"],
                                     "max_deviation_mm": mesh["max_deviation_mm"],
@@ -155,7 +169,8 @@ def convert_file(source: str, output: str, settings) -> dict:
         }
         scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance,
                       materials=tuple(materials), part_extras=tuple(extras),
-                      mm_per_repeat=settings.mm_per_repeat, up_axis=settings.up_axis)
+                      mm_per_repeat=settings.mm_per_repeat, up_axis=settings.up_axis,
+                      part_lods=tuple(lods) if any(lods) else ())
         t_w = time.perf_counter()
         sizes = write_scene(scene, output, fmt=settings.gltf_format)
         t_write = time.perf_counter() - t_w
@@ -193,7 +208,7 @@ def convert_file(source: str, output: str, settings) -> dict:
             "materials": sorted({p.name for p in materials}),
             "bytes": sizes,
             "seconds_by_stage": {"read": t_read, "sew": t_sew, "mesh": t_mesh, "measure": t_measure,
-                                 "weld": t_weld, "uv": t_uv, "write": t_write},
+                                 "weld": t_weld, "uv": t_uv, "lod": t_lod, "write": t_write},
             "meshes": meshes,
         })
     except PrepError as err:
@@ -392,7 +407,31 @@ def _worker(conn) -> None:
         task = conn.recv()
         if task is None:
             return
-        conn.send(convert_file(*task))
+        _limit_memory(getattr(task[2], "memory_limit_mb", None))
+        try:
+            entry = convert_file(*task)
+        except MemoryError:  # raised outside convert_file's own handler (while reporting)
+            entry = _failed(task[0], f"{task[0]}: out of memory", None)
+        conn.send(entry)
+
+
+def _limit_memory(limit_mb: float | None) -> None:
+    """Cap this process's data (heap and anonymous mappings) at `limit_mb`.
+
+    RLIMIT_DATA rather than RLIMIT_AS: OCCT's and glibc's threads reserve address space
+    they never touch (64 MiB malloc arenas, thread stacks), which RLIMIT_AS counts and
+    RLIMIT_DATA, since Linux 4.7, does not until it is made writable. Children (the sewing
+    fork, the xatlas process) inherit the cap.
+    """
+    if limit_mb is None:
+        return
+    import resource
+
+    limit = int(limit_mb * 2**20)
+    _, hard = resource.getrlimit(resource.RLIMIT_DATA)
+    if hard != resource.RLIM_INFINITY:
+        limit = min(limit, hard)
+    resource.setrlimit(resource.RLIMIT_DATA, (limit, hard))
 
 
 class _Slot:
@@ -439,36 +478,159 @@ def _failed(src: str, error: str, seconds: float | None) -> dict:
     return {"source": src, "output": None, "status": "failed", "error": error, "seconds": seconds}
 
 
-def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, progress=None) -> dict:
-    """Convert every file, `jobs` worker processes at a time; write OUT/report.json.
+def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, progress=None,
+              started=None, force: bool = False) -> dict:
+    """Convert every file, `jobs` at a time; write OUT/report.json (and report.html).
 
-    A worker that dies (a segfault inside OCCT) or runs past `settings.part_timeout_s`
-    fails its file only: it is killed, replaced, and the other files go on.
-    `progress(entry)` is called as each file finishes.
+    Files whose content, settings and prep version match the last run's and whose outputs
+    are unchanged are not converted again (`prep.cache`; `force` rebuilds them all, and
+    `settings.cache` off disables the cache). The rest run on local worker processes or,
+    with `settings.executor == "dask"` or a `settings.scheduler`, on a Dask cluster; in
+    both a worker that dies (a segfault inside OCCT) or runs past
+    `settings.part_timeout_s` fails its file only. `progress(entry)` is called as each file
+    finishes, `started(source)` as each one starts on a local worker.
     """
-    from multiprocessing.connection import wait
+    from . import cache
 
     out_dir.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(out_dir)
     names = output_names(files, "." + settings.gltf_format)
-    pending = [(str(f), str(out_dir / n), settings) for f, n in zip(files, names)]
-    pending.reverse()  # pop() from the end keeps the input order
     results: dict[str, dict] = {}
+    keys: dict[str, str | None] = {}
     t0 = time.perf_counter()
     timeout = float(getattr(settings, "part_timeout_s", 900.0))
-    # spawn: a forked child would inherit OCCT's global state and any threads mid-flight.
-    ctx = multiprocessing.get_context("spawn")
-    slots = [_Slot(ctx) for _ in range(max(1, min(jobs, len(pending))))]
 
     def finish(entry: dict) -> None:
+        entry.setdefault("cached", False)
+        if not entry["cached"] and entry.get("output") is not None and settings.cache:
+            k = keys.get(entry["source"])
+            if entry["status"] == "ok" and k is not None:
+                cache.store(entry["output"], k, entry)
         results[entry["source"]] = entry
         if progress:
             progress(entry)
 
+    todo = []
+    for f, n in zip(files, names):
+        src, out = str(f), str(out_dir / n)
+        if settings.cache:
+            t_k = time.perf_counter()
+            try:
+                keys[src] = cache.key(src, settings)
+            except OSError:
+                keys[src] = None  # unreadable: the conversion reports why
+            hit = None if force or keys[src] is None else cache.lookup(out, keys[src])
+            if hit is not None:
+                finish(dict(hit, cached=True, seconds=time.perf_counter() - t_k))
+                continue
+            cache.forget(out)  # rebuilt now: a kill before the new record must not trust the old
+        todo.append((src, out, settings))
+
+    if todo and (settings.executor == "dask" or settings.scheduler):
+        _run_dask(todo, settings, jobs, timeout, finish)
+    elif todo:
+        _run_local(todo, jobs, timeout, finish, started)
+    parts = [results[str(f)] for f in files]
+    if getattr(settings, "preview_images", False):
+        _write_previews(parts, out_dir, settings, timeout)
+    report = {
+        "prep_version": __version__,
+        "settings": _settings_dict(settings),
+        "totals": {
+            "files": len(parts),
+            "ok": sum(p["status"] == "ok" for p in parts),
+            "failed": sum(p["status"] != "ok" for p in parts),
+            "cached": sum(bool(p.get("cached")) for p in parts),
+            "triangles": int(sum(p.get("triangles") or 0 for p in parts)),
+            "xatlas_seconds": float(sum(p.get("xatlas_seconds") or 0.0 for p in parts)),
+            "uv_fallbacks": int(sum(p.get("uv_fallbacks") or 0 for p in parts)),
+            "seconds": time.perf_counter() - t0,
+        },
+        "parts": parts,
+    }
+    write_json_atomic(out_dir / "report.json", report)
+    if getattr(settings, "report_html", False):
+        from .report import write_html
+
+        write_html(report, out_dir / "report.html")
+    return report
+
+
+def _write_previews(parts: list[dict], out_dir: Path, settings, timeout: float) -> None:
+    """A preview PNG per converted output (OUT/previews/<stem>.png), drawn by prep's
+    renderer in a process of its own: a GL driver that crashes or hangs costs the
+    pictures, not the batch. Each entry gets "preview": its path, or None with
+    "preview_error" saying why."""
+    from .report import preview_path
+
+    todo = []
+    for p in parts:
+        if p["status"] != "ok" or not p.get("output"):
+            continue
+        png = preview_path(out_dir, p["output"])
+        p["preview"] = str(png)
+        if p.get("cached") and png.is_file() and png.stat().st_mtime >= Path(p["output"]).stat().st_mtime:
+            continue  # the picture of an unchanged output is still right
+        todo.append((p["output"], str(png)))
+    if not todo:
+        return
+    (out_dir / "previews").mkdir(exist_ok=True)
+    ctx = multiprocessing.get_context("spawn")
+    errors = ctx.Queue()
+    proc = ctx.Process(target=_render_previews, args=(todo, (settings.preview_width, settings.preview_height),
+                                                      errors))
+    proc.start()
+    proc.join(timeout=max(60.0, 10.0 * len(todo)) if timeout else None)
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+    failed = {}
+    while not errors.empty():
+        src, why = errors.get()
+        failed[src] = why
+    for p in parts:
+        png = p.get("preview")
+        if png is None:
+            continue
+        if p["output"] in failed or not Path(png).is_file():
+            p["preview"] = None
+            p["preview_error"] = failed.get(p["output"], "the renderer process died or timed out")
+
+
+def _render_previews(todo: list[tuple[str, str]], size: tuple[int, int], errors) -> None:
+    """In the preview process: render each (glTF, PNG) pair; report failures on `errors`."""
+    try:
+        from .render.api import preview_file
+    except Exception as err:  # moderngl or EGL missing: say so for every picture
+        for src, _ in todo:
+            errors.put((src, f"no renderer ({type(err).__name__}: {err})"))
+        return
+    for src, png in todo:
+        try:
+            preview_file(src, png, size, up="y")
+        except Exception as err:
+            errors.put((src, f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"))
+
+
+def _run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=None,
+               slots: list | None = None) -> None:
+    """Run `tasks` (source, output, settings) on `jobs` worker processes, or on the given
+    `slots`, which are then kept running for the caller's next call."""
+    from multiprocessing.connection import wait
+
+    pending = list(reversed(tasks))  # pop() from the end keeps the input order
+    keep = slots is not None
+    if slots is None:
+        # spawn: a forked child would inherit OCCT's global state and threads mid-flight.
+        ctx = multiprocessing.get_context("spawn")
+        slots = [_Slot(ctx) for _ in range(max(1, min(jobs, len(pending))))]
     try:
         while pending or any(s.task for s in slots):
             for slot in slots:
                 if slot.task is None and pending:
                     slot.start(pending.pop())
+                    if started:
+                        started(slot.task[0])
             busy = [s for s in slots if s.task]
             now = time.monotonic()
             next_deadline = min(s.started + timeout for s in busy)
@@ -480,9 +642,12 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
                         entry = slot.conn.recv()
                     except (EOFError, OSError):
                         code = slot.proc.exitcode if slot.proc else None
+                        limit = getattr(slot.task[2], "memory_limit_mb", None)
                         slot.kill()
+                        why = (f"; memory_limit_mb is {limit:g}, so it may have run out of memory"
+                               if limit else "")
                         finish(_failed(src, f"{src}: the worker process crashed (exit code {code}) "
-                                            "inside OCCT on this file", None))
+                                            f"inside OCCT on this file{why}", None))
                         continue
                     slot.task = None
                     finish(entry)
@@ -491,25 +656,98 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
                     finish(_failed(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
                                         "the worker was killed", timeout))
     finally:
-        for slot in slots:
-            slot.stop()
-    parts = [results[str(f)] for f in files]
-    report = {
-        "prep_version": __version__,
-        "settings": _settings_dict(settings),
-        "totals": {
-            "files": len(parts),
-            "ok": sum(p["status"] == "ok" for p in parts),
-            "failed": sum(p["status"] != "ok" for p in parts),
-            "triangles": int(sum(p.get("triangles") or 0 for p in parts)),
-            "xatlas_seconds": float(sum(p.get("xatlas_seconds") or 0.0 for p in parts)),
-            "uv_fallbacks": int(sum(p.get("uv_fallbacks") or 0 for p in parts)),
-            "seconds": time.perf_counter() - t0,
-        },
-        "parts": parts,
-    }
-    write_json_atomic(out_dir / "report.json", report)
-    return report
+        if not keep:
+            for slot in slots:
+                slot.stop()
+
+
+def _run_dask(tasks: list[tuple], settings, jobs: int, timeout: float, finish) -> None:
+    """Run `tasks` on a Dask distributed cluster: `settings.scheduler`, or a local cluster
+    of `jobs` single-threaded worker processes. Each task converts in a worker process of
+    its own inside the Dask worker (`_dask_task`), so a crash or hang in OCCT costs that
+    file, as locally, and not a Dask worker."""
+    import dask
+    from distributed import Client, LocalCluster, as_completed
+
+    # Dask workers are daemonic by default, and a daemonic process may not start the
+    # conversion process.
+    with dask.config.set({"distributed.worker.daemon": False}):
+        cluster = None
+        try:
+            if settings.scheduler:
+                try:
+                    client = Client(settings.scheduler, timeout=30)
+                except (OSError, TimeoutError) as err:
+                    raise PrepError(f"cannot reach the Dask scheduler {settings.scheduler} ({err})") from None
+            else:
+                cluster = LocalCluster(n_workers=max(1, min(jobs, len(tasks))), threads_per_worker=1,
+                                       processes=True, dashboard_address=None)
+                client = Client(cluster)
+            with client:
+                futures = {client.submit(_dask_task, task, timeout, pure=False,
+                                         key=f"prep-{i}-{hashlib.sha256(task[0].encode()).hexdigest()[:12]}"):
+                           task[0] for i, task in enumerate(tasks)}
+                for fut in as_completed(futures):
+                    src = futures[fut]
+                    try:
+                        entry = fut.result()
+                    except Exception as err:  # the Dask worker itself died, or the task could not run
+                        entry = _failed(src, f"{src}: the Dask task failed ({type(err).__name__}: "
+                                             f"{str(err).splitlines()[0] if str(err) else ''})", None)
+                    finish(entry)
+        finally:
+            if cluster is not None:
+                cluster.close()
+
+
+_DASK_SLOT = None
+
+
+def _dask_task(task: tuple, timeout: float) -> dict:
+    """One conversion inside a Dask worker, in a conversion process kept per Dask worker."""
+    global _DASK_SLOT
+    if multiprocessing.current_process().daemon:
+        # A daemonic Dask worker (an external cluster started without
+        # DASK_DISTRIBUTED__WORKER__DAEMON=False) cannot start one: convert in place.
+        return convert_file(*task)
+    if _DASK_SLOT is None:
+        import atexit
+
+        _DASK_SLOT = _Slot(multiprocessing.get_context("spawn"))
+        # Before multiprocessing's own exit handler, which would join the conversion
+        # process while it still waits for work from us.
+        atexit.register(_DASK_SLOT.stop)
+    out: list[dict] = []
+    _run_local([task], 1, timeout, out.append, slots=[_DASK_SLOT])
+    return out[0]
+
+
+_TEMP = re.compile(r"^\..+\.(\d+)\.[0-9a-f]{8}\.tmp$")  # prep.atomic's temp names
+
+
+def _remove_stale_temps(out_dir: Path) -> None:
+    """Delete temp files that a killed run (kill -9, power loss) left in `out_dir` and its
+    cache and preview folders; those of a process still running are left alone."""
+    for folder in (out_dir, out_dir / ".prep-cache", out_dir / "previews"):
+        try:
+            names = os.listdir(folder)
+        except OSError:
+            continue
+        for name in names:
+            m = _TEMP.match(name)
+            if not m:
+                continue
+            try:
+                os.kill(int(m.group(1)), 0)
+                continue  # its writer is alive (another run into the same folder)
+            except ProcessLookupError:
+                pass
+            except (PermissionError, OverflowError):
+                continue
+            try:
+                os.unlink(folder / name)
+            except OSError:
+                pass
 
 
 def _settings_dict(settings) -> dict:

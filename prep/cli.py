@@ -1,4 +1,5 @@
-"""The `prep` command line: `prep batch`, `prep nightly`, `prep --version`.
+"""The `prep` command line: `prep batch`, `prep nightly`, `prep report`, `prep preview`,
+`prep view`, `prep --version`.
 
 In:  argv.
 Out: files under the output directory (see `prep.batch`), a summary table on stdout,
@@ -49,6 +50,12 @@ def _tessellation_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=("glb", "gltf"), dest="gltf_format",
                    help="glb (default): one binary file; gltf: JSON plus a .bin beside it")
     p.add_argument("--jobs", "-j", type=int, metavar="N", help="worker processes")
+    p.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run the parts on this Dask scheduler (tcp://host:8786) instead of locally")
+    p.add_argument("--memory-limit", type=float, metavar="MB",
+                   help="fail a file whose conversion needs more than MB of memory per worker")
+    p.add_argument("--force", action="store_true",
+                   help="convert every input again, even those unchanged since the last run")
     p.add_argument("--part-timeout", type=float, metavar="S",
                    help="kill and fail a file whose conversion runs longer than S seconds")
 
@@ -70,17 +77,31 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("-o", "--output", metavar="OUT", help="override the config's output directory")
     _tessellation_flags(n)
 
-    for p in (b, n):
+    r = sub.add_parser("report", help="print the summary of a finished run and rewrite its report.html")
+    r.add_argument("report", metavar="OUT", help="the run's output directory, or its report.json")
+
+    for p in (b, n, r):
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
         p.add_argument("-v", "--verbose", action="count", default=0, help="more logging (-vv: debug)")
+    _register_render(sub)
     return parser
+
+
+def _register_render(sub) -> None:
+    """`prep preview` and `prep view`, from the renderer (prep/render/cli.py)."""
+    try:
+        from .render.cli import register
+    except ImportError:  # the renderer is optional at import time (moderngl missing)
+        return
+    register(sub)
 
 
 _FLAG_NAMES = {"chord_tolerance_mm": "--tolerance", "chord_tolerance_rel": "--tolerance-rel",
                "angle_deg": "--angle", "max_edge_length_mm": "--max-edge",
                "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material",
                "part_timeout_s": "--part-timeout", "sewing_tolerance_mm": "--sewing-tolerance",
-               "crease_deg": "--crease", "gltf_format": "--format"}
+               "crease_deg": "--crease", "gltf_format": "--format", "scheduler": "--scheduler",
+               "memory_limit_mb": "--memory-limit"}
 
 
 def _cli_flags(args) -> dict:
@@ -99,6 +120,8 @@ def _cli_flags(args) -> dict:
         "weld": False if args.no_weld else None,
         "crease_deg": args.crease,
         "gltf_format": args.gltf_format,
+        "scheduler": args.scheduler,
+        "memory_limit_mb": args.memory_limit,
     }
 
 
@@ -107,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         build_parser().print_help(sys.stderr)
         return EXIT_USAGE
-    level = logging.WARNING - 10 * min(args.verbose, 2)
+    level = logging.WARNING - 10 * min(getattr(args, "verbose", 0), 2)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     try:
         return _run(args)
@@ -126,6 +149,10 @@ def _run(args) -> int:
     from .cad import find_cad_files
     from .config import Settings, apply_cli, expand_inputs, load_job, load_settings
 
+    if args.command == "report":
+        return _report(Path(args.report), quiet=args.quiet)
+    if args.command not in ("batch", "nightly"):
+        return args.func(args)  # a renderer subcommand (prep/render/cli.py)
     if args.command == "batch":
         settings = load_settings(args.config) if args.config else Settings()
         inputs, out_dir = args.inputs, Path(args.output)
@@ -147,21 +174,50 @@ def _run(args) -> int:
     files = find_cad_files(expand_inputs(inputs))
     if not files:
         raise ConfigError(f"no .stp/.step/.igs/.iges files found in {', '.join(map(str, inputs))}")
-    return _convert(files, out_dir, settings, quiet=args.quiet)
+    return _convert(files, out_dir, settings, quiet=args.quiet, force=args.force)
 
 
-def _convert(files, out_dir: Path, settings, *, quiet: bool) -> int:
+def _report(path: Path, *, quiet: bool) -> int:
+    """`prep report OUT`: the summary table of a finished run, and its report.html again."""
+    import json
+
+    from .report import write_html
+
+    report_path = path / "report.json" if path.is_dir() else path
+    try:
+        report = json.loads(report_path.read_text(encoding="utf-8"))
+        report["parts"], report["totals"]  # noqa: B018 (the two keys the page needs)
+    except FileNotFoundError:
+        raise ConfigError(f"{report_path}: no such report (run prep batch or prep nightly first)") from None
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"{report_path}: not a prep report.json ({type(err).__name__}: {err})") from None
+    write_html(report, report_path.parent / "report.html")
+    if not quiet:
+        print(summary_table(report))
+    return EXIT_OK if report["totals"]["failed"] == 0 else EXIT_PART_FAILED
+
+
+def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False) -> int:
     from .batch import run_batch
 
     bar = None
+    running: list[str] = []
     if not quiet:
         from tqdm import tqdm
         bar = tqdm(total=len(files), unit="file", file=sys.stderr, dynamic_ncols=True,
                    disable=None)  # None: no bar when stderr is not a terminal
 
-    def progress(entry):
+    def started(source):
+        running.append(Path(source).name)
         if bar is not None:
-            bar.set_postfix_str(Path(entry["source"]).name[:40])
+            bar.set_postfix_str(", ".join(running)[:60], refresh=True)
+
+    def progress(entry):
+        name = Path(entry["source"]).name
+        if name in running:
+            running.remove(name)
+        if bar is not None:
+            bar.set_postfix_str(", ".join(running)[:60] or name[:60])
             bar.update(1)
         if entry["status"] != "ok":
             msg = f"prep: failed: {entry['error']}"
@@ -170,7 +226,8 @@ def _convert(files, out_dir: Path, settings, *, quiet: bool) -> int:
             else:
                 print(msg, file=sys.stderr)
 
-    report = run_batch(files, out_dir, settings, jobs=settings.jobs, progress=progress)
+    report = run_batch(files, out_dir, settings, jobs=settings.jobs, progress=progress,
+                       started=started, force=force)
     if bar is not None:
         bar.close()
     if not quiet:
@@ -185,7 +242,7 @@ def summary_table(report: dict) -> str:
         ok = p["status"] == "ok"
         rows.append((
             Path(p["source"]).name,
-            p.get("guarantee", "ok") if ok else "FAILED",
+            (p.get("guarantee", "ok") + (" (cached)" if p.get("cached") else "")) if ok else "FAILED",
             f"{p['triangles']:,}" if ok else "-",
             f"{p['max_deviation_mm']:.4f}" if ok else "-",
             f"{p['p99_deviation_mm']:.4f}" if ok else "-",
@@ -194,7 +251,8 @@ def summary_table(report: dict) -> str:
             f"{p['seconds']:.1f}" if p.get("seconds") is not None else "-",
         ))
     t = report["totals"]
-    rows.append(("total", f"{t['ok']} ok, {t['failed']} failed", f"{t['triangles']:,}", "", "", "", "",
+    cached = f", {t['cached']} cached" if t.get("cached") else ""
+    rows.append(("total", f"{t['ok']} ok, {t['failed']} failed{cached}", f"{t['triangles']:,}", "", "", "", "",
                  f"{t['seconds']:.1f}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))

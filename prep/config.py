@@ -61,6 +61,15 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
     validate_gltf: false
     gltf_format: glb             # glb | gltf (JSON + .bin)
     up_axis: z                   # the CAD data's up axis (z | y); glTF is written Y-up
+    executor: local              # local (jobs processes) | dask (a Dask cluster)
+    scheduler: null              # Dask scheduler address, tcp://host:8786 (implies dask)
+    memory_limit_mb: null        # per worker process, >= 64; a file needing more fails
+    cache: true                  # skip inputs unchanged since the last run (OUT/.prep-cache)
+    preview_images: false        # a preview PNG per output (OUT/previews/)
+    preview_width: 640
+    preview_height: 480
+    report_html: true            # OUT/report.html beside report.json
+    lods: [0.5, 0.1]             # coarser levels (MSFT_lod), fractions of the triangles; [] none
     materials:                   # top level only (not in profiles)
       presets:                   # the user's, over prep.materials.PRESETS
         blue_paint: {base: metallic_paint, color: "#1030a0", specular_exponent: 90}
@@ -125,12 +134,16 @@ UV_MODES = ("atlas", "surface")
 # The YAML sections and the keys each holds; every other settings key is top-level.
 SECTIONS = {"tessellation": TESSELLATION_KEYS, "healing": HEALING_KEYS, "uv": UV_KEYS}
 TOP_SETTING_KEYS = ("overrides", "material", "jobs", "part_timeout_s", "name_codepage", "validate_gltf",
-                    "gltf_format", "up_axis")
+                    "gltf_format", "up_axis", "executor", "scheduler", "memory_limit_mb", "cache",
+                    "preview_images", "preview_width", "preview_height", "report_html", "lods")
+# Keys that change how a run goes, not a byte of what it writes: left out of the cache key.
+RUN_ONLY_KEYS = ("jobs", "part_timeout_s", "executor", "scheduler", "memory_limit_mb", "cache",
+                 "preview_images", "preview_width", "preview_height", "report_html", "validate_gltf")
 GLTF_FORMATS = ("glb", "gltf")
 _TOLERANCES = ("chord_tolerance_mm", "chord_tolerance_rel")
 
 # Bumped whenever the meaning of a field changes, so that old cache entries stop matching.
-_KEY_SCHEMA = 1
+_KEY_SCHEMA = 2
 
 
 # --------------------------------------------------------------------------- field checks
@@ -219,6 +232,30 @@ def _material(v: object) -> str | None:
     return v
 
 
+def _lods(v: object) -> tuple[float, ...]:
+    if v is None:
+        return ()
+    if isinstance(v, str):  # --lods 0.5,0.1
+        try:
+            v = [float(x) for x in v.split(",") if x.strip()]
+        except ValueError:
+            raise _Invalid(f"expected fractions such as 0.5,0.1, got {_show(v)}") from None
+    if not isinstance(v, (list, tuple)):
+        raise _Invalid(f"expected a list of triangle fractions such as [0.5, 0.1], got {_describe(v)}")
+    out = tuple(_number(x, 0, 1, high_open=True) for x in v)
+    if len(out) > 8:
+        raise _Invalid(f"{len(out)} levels; at most 8")
+    if any(b >= a for a, b in zip(out, out[1:])):
+        raise _Invalid(f"{list(out)} must decrease: each level has fewer triangles than the one before")
+    return out
+
+
+def _address(v: object) -> str:
+    if not isinstance(v, str) or not v.strip() or any(c.isspace() for c in v.strip()):
+        raise _Invalid(f"expected a Dask scheduler address such as 'tcp://host:8786', got {_describe(v)}")
+    return v.strip()
+
+
 def _codepage(v: object) -> str:
     if _is_number(v):  # `name_codepage: 1252` is the Windows code page, unquoted
         raise _Invalid(f"expected a codec name, got {_describe(v)} (write 'cp{v}')")
@@ -267,6 +304,15 @@ _CHECKS: dict[str, Callable[[object], object]] = {
     "validate_gltf": _flag,
     "gltf_format": lambda v: _choice(v, GLTF_FORMATS, "glTF format"),
     "up_axis": lambda v: _choice(v, ("z", "y"), "up axis"),
+    "executor": lambda v: _choice(v, ("local", "dask"), "executor"),
+    "scheduler": lambda v: None if v is None else _address(v),
+    "memory_limit_mb": lambda v: _number(v, 64, math.inf, low_open=False, high_open=True, nullable=True),
+    "cache": _flag,
+    "preview_images": _flag,
+    "preview_width": lambda v: _count(v, 16),
+    "preview_height": lambda v: _count(v, 16),
+    "report_html": _flag,
+    "lods": lambda v: _lods(v),
 }
 
 
@@ -386,6 +432,18 @@ class Settings:
         gltf_format: "glb" (one binary file) or "gltf" (JSON + one .bin beside it).
         up_axis: the CAD data's up axis, "z" (CATIA, ICEM Surf, most CAD) or "y"; glTF's up
             is +Y, so Z-up data is turned -90 degrees about X at the roots of the tree.
+        executor: "local" (`jobs` worker processes here) or "dask" (a Dask distributed
+            cluster: `scheduler`, or a local cluster of `jobs` workers when None).
+        scheduler: a Dask scheduler address ("tcp://host:8786"); giving one means "dask".
+        memory_limit_mb: per worker process, MB (>= 64), or None: a file whose conversion
+            needs more fails (out of memory) instead of swapping the machine to a halt.
+        cache: skip inputs whose content, settings and prep version match the last run's
+            and whose outputs are unchanged (OUT/.prep-cache).
+        preview_images: render a preview PNG of every output (OUT/previews/).
+        preview_width, preview_height: their size, pixels.
+        report_html: write OUT/report.html beside report.json.
+        lods: coarser levels of detail to write per part (MSFT_lod), as fractions of the
+            full triangle count, decreasing, each in (0, 1); () for none.
         jobs: parts converted in parallel, >= 1.
         part_timeout_s: wall-clock limit per input file, s, > 0: a file whose worker runs
             longer (OCCT can hang on bad data) is killed and reported as failed.
@@ -430,6 +488,15 @@ class Settings:
     presets: tuple[Preset, ...] = ()
     gltf_format: str = "glb"
     up_axis: str = "z"
+    executor: str = "local"
+    scheduler: str | None = None
+    memory_limit_mb: float | None = None
+    cache: bool = True
+    preview_images: bool = False
+    preview_width: int = 640
+    preview_height: int = 480
+    report_html: bool = True
+    lods: tuple[float, ...] = ()
 
     def __post_init__(self):
         mm, rel = self.chord_tolerance_mm, self.chord_tolerance_rel
@@ -508,11 +575,11 @@ class Settings:
 
     def key(self) -> str:
         """sha256 hex of the fields that can change what is written, for a cache: equal
-        settings give equal keys in every process and on every platform. `jobs` is left
-        out (how many parts run at once changes no output byte), and so is part_timeout_s."""
+        settings give equal keys in every process and on every platform. RUN_ONLY_KEYS are
+        left out (how many parts run at once, and where, changes no output byte)."""
         payload: dict[str, Any] = {"schema": _KEY_SCHEMA}
         for f in dataclasses.fields(self):
-            if f.name in ("jobs", "part_timeout_s"):
+            if f.name in RUN_ONLY_KEYS:
                 continue
             v = getattr(self, f.name)
             if f.name == "overrides":
@@ -783,6 +850,16 @@ def _settings_mapping(doc: _Doc, entries, keypath: str, allowed: tuple[str, ...]
         path = _join(keypath, name)
         if name == "overrides":
             out[name] = _overrides(doc, vn, path)
+            continue
+        if name == "lods" and isinstance(vn, SequenceNode):
+            items = []
+            for j, n in enumerate(vn.value):
+                x = doc.scalar(n, f"{path}[{j}]")
+                items.append(float(x) if isinstance(x, str) and _FLOAT_12.fullmatch(x) else x)
+            try:
+                out[name] = _lods(items)
+            except _Invalid as err:
+                doc.fail(vn, path, str(err))
             continue
         if name in _TOLERANCES and isinstance(vn, ScalarNode) and doc.scalar(vn, path) is None:
             doc.fail(vn, path, "expected a number, got null (set the other chord tolerance "

@@ -131,6 +131,7 @@ class _Builder:
         self._material_index: dict[tuple, int] = {}
         self._material_names: set[str] = set()
         self._mesh_of_part: dict[int, tuple[int | None, np.ndarray]] = {}
+        self._lods_of_part: dict[int, tuple[list[int], list[float]]] = {}
 
     def add_view(self, data: np.ndarray | bytes, target: int | None, kind: str) -> int:
         raw = data if isinstance(data, bytes) else data.tobytes()
@@ -200,9 +201,36 @@ class _Builder:
         if part_index not in self._mesh_of_part:
             assert 0 <= part_index < len(scene.parts), f"node references part {part_index}"
             extras = scene.part_extras[part_index] if scene.part_extras else None
-            self._mesh_of_part[part_index] = _add_mesh(self, scene.parts[part_index],
-                                                       scene.materials, extras)
+            levels = scene.part_lods[part_index] if scene.part_lods else ()
+            mesh, origin, lods = _add_mesh(self, scene.parts[part_index], scene.materials, extras,
+                                           tuple(p for p, _ in levels))
+            self._mesh_of_part[part_index] = (mesh, origin)
+            self._lods_of_part[part_index] = (lods, [c for _, c in levels])
         return self._mesh_of_part[part_index]
+
+    def attach(self, scene: Scene, part_index: int, node: dict) -> None:
+        """Give `node` (already holding the part's mesh and transform) its coarser levels:
+        one node per level, outside the scene tree with the same transform, named in
+        MSFT_lod; MSFT_screencoverage in the node's extras says when each is drawn."""
+        lods, coverage = self._lods_of_part.get(part_index, ([], []))
+        if not lods:
+            return
+        ids = []
+        for mesh in lods:
+            lod_node = {k: v for k, v in node.items() if k in ("translation", "rotation", "scale")}
+            lod_node["mesh"] = mesh
+            if "name" in node:
+                lod_node["name"] = f"{node['name']} LOD{len(ids) + 1}"
+            self.nodes.append(lod_node)
+            ids.append(len(self.nodes) - 1)
+        node.setdefault("extensions", {})["MSFT_lod"] = {"ids": ids}
+        # One threshold per level: level i (0 the full mesh) is drawn while the node covers
+        # at least threshold[i] of the window; the last level is kept below that (0).
+        thresholds = [_num(c) for c in coverage] + [0.0]
+        for i in range(1, len(thresholds)):  # readers expect them strictly decreasing
+            thresholds[i] = min(thresholds[i], thresholds[i - 1] * 0.999)
+        node.setdefault("extras", {})["MSFT_screencoverage"] = thresholds
+        self.extensions.add("MSFT_lod")
 
 
 def _build(scene: Scene, extras: dict | None) -> tuple[dict, list[bytes], dict]:
@@ -274,6 +302,8 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None =
         out.update(_trs(matrix, what))
         index = len(b.nodes)
         b.nodes.append(out)
+        if mesh is not None and not node.children:
+            b.attach(scene, node.part, out)
         if mesh is not None and node.children:
             carrier: dict = {"mesh": mesh}
             if scene.parts[node.part].name:
@@ -281,6 +311,7 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None =
             carrier.update(_trs(_times_translation(np.eye(4), origin), what))
             out["children"] = [len(b.nodes)]
             b.nodes.append(carrier)
+            b.attach(scene, node.part, carrier)
         if parent is None:
             out_root = index
         else:
@@ -364,8 +395,12 @@ def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------- meshes
 
 
-def _add_mesh(b: _Builder, part: Part, materials: tuple = (),
-              extras: dict | None = None) -> tuple[int | None, np.ndarray]:
+def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | None = None,
+              lods: tuple = ()) -> tuple[int | None, np.ndarray, list[int]]:
+    """Add the mesh of `part` and one mesh per level in `lods` (Parts over the same
+    vertices, `prep.lod`); return (mesh index or None, origin mm, the levels' mesh
+    indices). A level's primitives reuse the full mesh's vertex accessors: it adds only an
+    index buffer."""
     tris = np.asarray(part.triangles, dtype=np.int64)
     tri_face = np.asarray(part.triangle_face)
     n_vertices = len(part.positions)
@@ -377,7 +412,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (),
     keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
     tris, tri_face = tris[keep], tri_face[keep]
     if not len(tris):
-        return None, np.zeros(3)  # a mesh needs >= 1 primitive; the node just stays empty
+        return None, np.zeros(3), []  # a mesh needs >= 1 primitive; the node stays empty
 
     positions = np.asarray(part.positions, dtype=np.float64)
     # Boolean masks instead of np.unique: O(n) rather than a sort, which dominated on
@@ -407,6 +442,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (),
     bounds = np.searchsorted(by_rank[order], np.arange(len(appearance) + 1))
     remap = np.empty(n_vertices, dtype=np.int64)
     primitives = []
+    by_group: dict[int, tuple[dict, np.ndarray]] = {}  # group -> (primitive, its vertices)
     for r, g in enumerate(appearance):
         sub = tris[order[bounds[r]:bounds[r + 1]]]
         in_use[:] = False
@@ -442,13 +478,37 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (),
             "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices"),
             "material": b.material(rgba, preset),
         })
+        by_group[int(g)] = (primitives[-1], used)
     mesh: dict = {"primitives": primitives}
     if part.name:
         mesh["name"] = part.name
     if extras:
         mesh["extras"] = extras
     b.meshes.append(mesh)
-    return len(b.meshes) - 1, origin
+    lod_meshes = []
+    for k, level in enumerate(lods, start=1):
+        lod_tris = np.asarray(level.triangles, dtype=np.int64)
+        ok = (lod_tris[:, 0] != lod_tris[:, 1]) & (lod_tris[:, 1] != lod_tris[:, 2]) & \
+             (lod_tris[:, 0] != lod_tris[:, 2])
+        lod_tris = lod_tris[ok]
+        lod_group = face_group.reshape(-1)[np.asarray(level.triangle_face)[ok]]
+        lod_prims = []
+        for g in appearance:  # the full mesh's primitive order
+            sub = lod_tris[lod_group == g]
+            if not len(sub):
+                continue
+            prim, used = by_group[int(g)]
+            local = np.searchsorted(used, sub)  # a level only uses its group's vertices
+            assert (used[local] == sub).all(), "a level uses a vertex its group does not"
+            idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
+            lod_prims.append({"attributes": prim["attributes"], "material": prim["material"],
+                              "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices")})
+        lod_mesh: dict = {"primitives": lod_prims}
+        if part.name:
+            lod_mesh["name"] = f"{part.name} LOD{k}"
+        b.meshes.append(lod_mesh)
+        lod_meshes.append(len(b.meshes) - 1)
+    return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes
 
 
 def _face_colors(part: Part) -> np.ndarray:

@@ -128,6 +128,8 @@ class Scene:
             (provenance: part id, tolerance asked, deviation measured), or () for none.
         mm_per_repeat: mm of surface per TEXCOORD_0 unit (`prep.uv`), which sets the
             tiling of the materials' textures.
+        part_lods: per part, its coarser levels as ((Part over the same vertices,
+            screen coverage), ...) (`prep.lod`), or () for none.
         up_axis: which axis of the data is up: "z" (CAD's convention) makes the glTF writer
             turn the roots -90 degrees about X, since glTF's up is +Y; "y" writes as is.
     """
@@ -142,3 +144,4 @@ class Scene:
     part_extras: tuple = ()
     mm_per_repeat: float = 100.0
     up_axis: str = "y"
+    part_lods: tuple = ()

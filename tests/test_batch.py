@@ -157,8 +157,8 @@ def schema_keys() -> tuple[set, set, set, set, set, set]:
     meshes_at = text.index('"meshes"', parts_start)
     part = set(re.findall(r'"(\w+)":', text[parts_start:meshes_at])) - {"parts"}
     part |= {"meshes"}
-    part -= {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "json", "total", "read", "sew",
-             "mesh", "measure", "weld", "uv", "write"}
+    part -= {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "images", "json", "total", "read", "sew",
+             "mesh", "measure", "weld", "uv", "lod", "write"}
     mesh_src = text[meshes_at: text.index("]", meshes_at)]
     mesh_src, healing_src = mesh_src.split("{", 1)[1].split('"healing"', 1)
     healing_src, uv_src = healing_src.split('"uv"', 1)
@@ -236,7 +236,8 @@ def one_error_line(stderr: str) -> str:
 
 
 def leftovers(out_dir: Path) -> list[str]:
-    return [p.name for p in out_dir.rglob("*") if p.name.startswith(".") or p.name.endswith(".tmp")]
+    return [p.name for p in out_dir.rglob("*")
+            if (p.name.startswith(".") and p.name != ".prep-cache") or p.name.endswith(".tmp")]
 
 
 # --------------------------------------------------------------------------- (a) wheel assembly
@@ -257,7 +258,8 @@ def wheels(tmp_path_factory):
 def test_wheels_exit_and_files(wheels):
     assert wheels["code"] == EXIT_OK, wheels["report"]
     assert wheels["glb"].is_file()
-    assert sorted(p.name for p in wheels["out"].iterdir()) == ["report.json", "wheel_assembly.glb"]
+    assert sorted(p.name for p in wheels["out"].iterdir()) == \
+        [".prep-cache", "report.html", "report.json", "wheel_assembly.glb"]
 
 
 def test_wheels_validate_clean(wheels, validator):
@@ -422,7 +424,10 @@ def test_mixed_batch(mixed, validator, capsys):
         assert not (out / (Path(rel).stem + ".glb")).exists()
 
     assert not leftovers(out), leftovers(out)
-    assert sorted(p.name for p in out.iterdir()) == sorted([g.name for g in glbs] + ["report.json"])
+    assert sorted(p.name for p in out.iterdir()) == \
+        sorted([g.name for g in glbs] + [".prep-cache", "report.html", "report.json"])
+    # Only the converted files have cache records: a broken file is tried again next time.
+    assert sorted(p.name for p in (out / ".prep-cache").iterdir()) == sorted(g.name + ".json" for g in glbs)
     assert_valid(validator, glbs)
     # the summary table lists every file, the broken ones as FAILED
     assert captured.out.count("FAILED") == len(BROKEN), captured.out
@@ -449,7 +454,8 @@ def test_part_timeout_fails_only_that_file(tmp_path, capsys):
     (p,) = report["parts"]
     assert p["status"] == "failed" and p["output"] is None
     assert str(src) in p["error"] and "timed out" in p["error"] and "\n" not in p["error"], p["error"]
-    assert sorted(q.name for q in out.iterdir()) == ["report.json"]
+    # A timed-out file leaves no output and no cache record, so it is tried again.
+    assert sorted(q.name for q in out.iterdir()) == ["report.html", "report.json"]
 
 
 # --------------------------------------------------------------------------- (c) usage errors

@@ -530,12 +530,14 @@ def test_key_changes_with_what_is_written():
     assert base.key() == Settings().key()
     assert base.key() == Settings(max_seconds=300, angle_deg=20).key()  # int and float alike
     assert base.key() == Settings(jobs=8).key()  # parallelism writes the same bytes
+    # and neither do the validator, the executor, the cache or the previews
+    assert base.key() == Settings(validate_gltf=True, executor="dask", cache=False,
+                                  preview_images=True, memory_limit_mb=2000).key()
     variants = [Settings(chord_tolerance_mm=0.1000001), Settings(angle_deg=21),
                 Settings(chord_tolerance_mm=None, chord_tolerance_rel=0.1),
                 Settings(max_edge_length_mm=10), Settings(guarantee=False),
                 Settings(max_triangles=10), Settings(max_seconds=1), Settings(mesh_algo="watson"),
                 Settings(material="chrome"), Settings(name_codepage="cp1252"),
-                Settings(validate_gltf=True),
                 Settings(overrides=(Override("rim*", (("angle_deg", 10),)),)),
                 Settings(overrides=(Override("rim*", (("angle_deg", 10),)),
                                     Override("r*", (("angle_deg", 5),)))),

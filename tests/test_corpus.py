@@ -217,7 +217,7 @@ def test_outputs_validate_clean(corpus, validator):
            for g in glbs if reports[g]["numErrors"] or reports[g]["numWarnings"]}
     assert not bad, f"validator errors/warnings (errors, warnings, codes): {bad}"
     leftovers = [p.name for p in corpus["out"].iterdir()
-                 if p.name.startswith(".") or p.name.endswith(".tmp")]
+                 if (p.name.startswith(".") and p.name != ".prep-cache") or p.name.endswith(".tmp")]
     assert not leftovers, leftovers
 
 

@@ -1,0 +1,94 @@
+"""The incremental-run cache: which outputs of the last run still hold for this one.
+
+In:  an input CAD file, the `Settings` in effect, the output path(s) a conversion wrote.
+Out: OUT/.prep-cache/<output name>.json per converted input, holding the key it was made
+     under, the report entry, and the sha256 of every output file; `lookup` returns the
+     entry when the key matches and every output is still there, byte for byte.
+Units: none.
+
+The key is sha256 over: the input's content (not its name or mtime: a file copied or
+touched is the same input), `Settings.key()` (every setting that can change an output byte,
+per-part overrides and material rules included, so a changed rule rebuilds; the run-only
+settings such as jobs and the executor are left out) and prep's version (a new prep may
+write other bytes). A cache record is written only after its outputs are in place, so a run
+killed between the two rebuilds that input next time rather than trusting a half-known
+state.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+from . import __version__
+from .atomic import write_atomically
+
+CACHE_DIR = ".prep-cache"
+_CHUNK = 1 << 20
+
+
+def file_digest(path: str | os.PathLike) -> str:
+    """sha256 hex of a file's content, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(_CHUNK):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def key(source: str | os.PathLike, settings) -> str:
+    """The cache key of converting `source` under `settings` with this prep."""
+    payload = {"input": file_digest(source), "settings": settings.key(), "prep": __version__}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+
+def outputs_of(output: str | os.PathLike) -> list[Path]:
+    """The files a conversion to `output` writes: the .glb, or the .gltf and its .bin."""
+    out = Path(output)
+    return [out, out.with_suffix(".bin")] if out.suffix == ".gltf" else [out]
+
+
+def _record_path(output: str | os.PathLike) -> Path:
+    out = Path(output)
+    return out.parent / CACHE_DIR / (out.name + ".json")
+
+
+def lookup(output: str | os.PathLike, cache_key: str) -> dict | None:
+    """The report entry stored for `output` under `cache_key`, or None when there is none,
+    it was made under another key, or an output is missing or changed."""
+    try:
+        record = json.loads(_record_path(output).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if not isinstance(record, dict) or record.get("key") != cache_key:
+        return None
+    files = record.get("outputs", {})
+    for path in outputs_of(output):
+        want = files.get(path.name)
+        if not path.is_file() or want is None:
+            return None
+        if want != file_digest(path):
+            return None  # edited or replaced since: rebuild rather than report stale bytes
+    entry = record.get("entry")
+    return entry if isinstance(entry, dict) else None
+
+
+def store(output: str | os.PathLike, cache_key: str, entry: dict) -> None:
+    """Record that `output` (already written) is what `cache_key` produces."""
+    record = {"key": cache_key, "prep": __version__,
+              "outputs": {p.name: file_digest(p) for p in outputs_of(output) if p.is_file()},
+              "entry": entry}
+    path = _record_path(output)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(record, sort_keys=True, default=str)  # NaN stays NaN: Python reads it back
+    write_atomically(path, [text.encode("utf-8")], what="cache record")
+
+
+def forget(output: str | os.PathLike) -> None:
+    """Drop the record for `output` (its input failed this time)."""
+    try:
+        _record_path(output).unlink()
+    except OSError:
+        pass

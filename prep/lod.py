@@ -1,0 +1,139 @@
+"""Levels of detail: coarser index buffers over a part's own vertices, with their measured
+error and the screen size each is good for.
+
+In:  a welded `Part` (mm), target triangle fractions (each in (0, 1), decreasing).
+Out: per level a `Part` sharing the input's vertex arrays (only `triangles` and
+     `triangle_face` differ) and a `LodInfo`: triangles, the Hausdorff distance to the full
+     mesh (mm, measured both ways with pymeshlab), and the screen coverage below which
+     the level is drawn (MSFT_lod's MSFT_screencoverage, written by `prep.gltf`).
+Units: mm; coverage is a fraction of the window height.
+
+Why meshoptimizer (bench/lod.py, bench/results/lod.json): of the three simplifiers the
+field offers (fast-simplification, meshoptimizer, pymeshlab's quadric edge collapse) it
+is the only one that reached every target with open boundaries and UV seams intact, at
+10-20x the others' speed. It only drops indices and never moves or makes a vertex, so a
+level keeps the exact-surface positions, normals, UVs and tangents of the vertices it
+keeps, and `prep.gltf` can give it the full mesh's vertex accessors (a level costs its
+index buffer only). Each primitive group (CAD colour and material, what `prep.gltf` makes
+one primitive of) is simplified alone with its border locked: group borders, crease splits
+and UV seams are borders in the index topology, so no crack or seam can open there.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from .part import Part
+
+# Screen height the coverage thresholds are computed for: a level is drawn where its
+# error projects to at most one pixel of a 1080-line view.
+REFERENCE_PIXELS = 1080
+
+
+@dataclass(frozen=True)
+class LodInfo:
+    """One level's figures.
+
+    Attributes:
+        ratio: the requested fraction of the full triangle count.
+        triangles: what the level has (the border lock can keep more than asked).
+        hausdorff_mm: symmetric Hausdorff distance to the full-resolution mesh, mm.
+        screen_coverage: the largest fraction of the window height at which this level's
+            error stays under one pixel of REFERENCE_PIXELS (1 = always acceptable).
+        seconds: simplification and measurement time.
+    """
+
+    ratio: float
+    triangles: int
+    hausdorff_mm: float
+    screen_coverage: float
+    seconds: float
+
+
+def group_keys(part: Part) -> np.ndarray:
+    """(n_triangles,) int64: the primitive group of each triangle (colour and material of
+    its face), numbered by first appearance, as `prep.gltf` groups primitives."""
+    colors = np.asarray(part.face_colors, dtype=np.float32)
+    mats = (np.full(part.n_faces, -1.0, dtype=np.float32) if part.face_material is None
+            else np.asarray(part.face_material, dtype=np.float32))
+    keys = np.column_stack([np.nan_to_num(colors, nan=-2.0), mats])
+    _, face_group = np.unique(keys, axis=0, return_inverse=True)
+    return face_group.reshape(-1)[np.asarray(part.triangle_face)]
+
+
+def simplify(part: Part, ratio: float) -> Part:
+    """`part` with about `ratio` of its triangles, per primitive group, borders locked."""
+    import meshoptimizer
+
+    assert 0 < ratio < 1, ratio
+    tris = np.asarray(part.triangles)
+    group = group_keys(part)
+    # float32 relative to the part's centre: meshoptimizer takes float32, and far from the
+    # origin absolute coordinates would lose the sub-micrometre steps the mesh has.
+    pos = np.asarray(part.positions)
+    centre = (pos.min(axis=0) + pos.max(axis=0)) / 2 if len(pos) else np.zeros(3)
+    local = np.ascontiguousarray((pos - centre).astype(np.float32))
+    out_tris, out_faces = [], []
+    for g in np.unique(group):
+        sel = np.flatnonzero(group == g)
+        idx = np.ascontiguousarray(tris[sel].reshape(-1).astype(np.uint32))
+        target = max(3, int(len(idx) * ratio) // 3 * 3)
+        dest = np.zeros_like(idx)
+        # target_error 1: the triangle target decides, not an error bound (the error is
+        # measured afterwards instead).
+        n = meshoptimizer.simplify(dest, idx, local, target_index_count=target, target_error=1.0,
+                                   options=meshoptimizer.SIMPLIFY_LOCK_BORDER)
+        kept = dest[:n].reshape(-1, 3).astype(np.int64)
+        out_tris.append(kept)
+        # All of a group's faces share its colour and material, which is all the writer
+        # reads from triangle_face; the first face stands for them.
+        out_faces.append(np.full(len(kept), part.triangle_face[sel[0]], dtype=np.int32))
+    triangles = np.concatenate(out_tris) if out_tris else tris[:0]
+    faces = np.concatenate(out_faces) if out_faces else np.asarray(part.triangle_face)[:0]
+    return dataclasses.replace(part, triangles=triangles, triangle_face=faces)
+
+
+def hausdorff_mm(a: Part, b: Part) -> float:
+    """Symmetric Hausdorff distance between two meshes over the same vertices, mm
+    (pymeshlab's sampling filter, vertices, edges and faces, both directions)."""
+    import pymeshlab
+
+    def mesh(p: Part):
+        used = np.unique(np.asarray(p.triangles))
+        remap = np.full(len(p.positions), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        return pymeshlab.Mesh(vertex_matrix=np.asarray(p.positions)[used],
+                              face_matrix=remap[np.asarray(p.triangles)].astype(np.int32))
+
+    if not (len(a.triangles) and len(b.triangles)):
+        return 0.0
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(mesh(a))
+    ms.add_mesh(mesh(b))
+    samples = int(min(max(2 * len(a.triangles), 20_000), 1_000_000))
+    worst = 0.0
+    for sampled, target in ((1, 0), (0, 1)):
+        r = ms.get_hausdorff_distance(sampledmesh=sampled, targetmesh=target, samplevert=True,
+                                      sampleedge=True, sampleface=True, samplenum=samples)
+        worst = max(worst, float(r["max"]))
+    return worst
+
+
+def build_lods(part: Part, ratios: tuple[float, ...]) -> list[tuple[Part, LodInfo]]:
+    """The levels for `ratios` (decreasing), each measured against the full mesh."""
+    pos = np.asarray(part.positions)
+    diag = float(np.linalg.norm(pos.max(axis=0) - pos.min(axis=0))) if len(pos) else 0.0
+    out = []
+    for ratio in ratios:
+        t0 = time.perf_counter()
+        level = simplify(part, ratio)
+        h = hausdorff_mm(part, level)
+        # Projected error in pixels = h / diag * coverage * REFERENCE_PIXELS; at most 1.
+        coverage = 1.0 if h <= 0 else min(1.0, diag / (h * REFERENCE_PIXELS))
+        out.append((level, LodInfo(float(ratio), int(level.n_triangles), h, coverage,
+                                   time.perf_counter() - t0)))
+    return out
