@@ -1,7 +1,7 @@
 # make run   : create .venv, install, convert sample_cad/ with configs/nightly.yaml into out/
 # make test  : install what the tests need (Python packages, npm gltf-validator), run pytest
 # make samples: regenerate sample_cad/ from its script
-# make bench : install the bench extras (cascadio, meshoptimizer, matplotlib), run bench/*.py
+# make bench : install the bench extras (cascadio, matplotlib), run bench/*.py
 
 PY      ?= python3.11
 VENV    := .venv
@@ -19,9 +19,7 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
-# Chromium is order-only (after the |): a missing binary is still installed, but its
-# mtime never makes the npm tools reinstall.
-.tools/.installed: prep/validator/package.json prep/validator/package-lock.json | /usr/bin/chromium
+.tools/.installed: prep/validator/package.json prep/validator/package-lock.json
 	@command -v npm >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq nodejs npm; }
 	mkdir -p .tools && cp prep/validator/package.json prep/validator/package-lock.json .tools/ && npm ci --prefix .tools --no-audit --no-fund
 	touch $@
@@ -31,10 +29,20 @@ $(STAMP): $(BIN)/python pyproject.toml
 /usr/bin/chromium:
 	@test -x $@ || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends chromium; }
 
-run: $(STAMP)
+# EGL and Mesa's llvmpipe for the renderer tests (tests/test_render.py renders headless
+# through EGL); installed only when one of the three packages is missing.
+.PHONY: egl
+egl:
+	@test "$$(dpkg-query -W -f='$${Status}\n' libegl1 libegl-mesa0 libgl1-mesa-dri 2>/dev/null | grep -c 'ok installed')" = 3 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri; }
+
+# The nightly job validates every file it writes (the npm validator) and draws a preview
+# of each (EGL).
+run: $(STAMP) .tools/.installed | egl
 	$(BIN)/prep nightly configs/nightly.yaml
 
-test: $(STAMP) .tools/.installed
+# Chromium is order-only (after the |): a missing binary is still installed, but its mtime
+# never makes anything rebuild.
+test: $(STAMP) .tools/.installed | /usr/bin/chromium egl
 	$(BIN)/python -m pytest -q
 
 samples: $(STAMP)
@@ -48,6 +56,7 @@ bench: $(STAMP)
 	nice -n 10 $(BIN)/python bench/cracks.py
 	nice -n 10 $(BIN)/python bench/tradeoff.py
 	nice -n 10 $(BIN)/python bench/lod.py
+	nice -n 10 $(BIN)/python bench/scaling.py
 
 clean:
 	rm -rf out .pytest_cache

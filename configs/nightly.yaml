@@ -114,4 +114,5 @@ memory_limit_mb: null
 jobs: 1
 # OCCT can hang on bad data: a file still running after this long is killed and reported.
 part_timeout_s: 900
-validate_gltf: false
+# Every file written goes through the Khronos glTF-Validator; its counts are in the report.
+validate_gltf: true

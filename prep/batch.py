@@ -58,6 +58,10 @@ REPORT_SCHEMA = """report.json:
                "images": int (embedded PNG textures), "json": int, "total": int (file size;
                .gltf + .bin together)},
      "seconds": float,
+     "validation": null, or with validate_gltf: {errors, warnings, infos, codes} from the
+         Khronos glTF-Validator, or {skipped: why} where it is not installed,
+     "preview": null, or with preview_images the PNG's path (null and a preview_error if
+         the renderer failed),
      "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "uv": s, "lod": s,
                           "write": s},
      "meshes": [per prototype: {"name", "materials" (its faces' presets), "lods" (per level: ratio,
@@ -103,7 +107,7 @@ def convert_file(source: str, output: str, settings) -> dict:
 
     t0 = time.perf_counter()
     entry = {"source": source, "output": None, "status": "failed", "error": None,
-             "material": settings.material}
+             "material": settings.material, "validation": None, "preview": None}
     try:
         model = read_cad(source, codepage=settings.name_codepage)
         t_read = time.perf_counter() - t0
@@ -404,7 +408,10 @@ def _worker(conn) -> None:
     # may have forked (prep.heal.sew's time bound), which would otherwise run on.
     os.setpgrp()
     while True:
-        task = conn.recv()
+        try:
+            task = conn.recv()
+        except (EOFError, OSError):
+            return  # the parent is gone (a Dask worker shut down): nothing left to do
         if task is None:
             return
         _limit_memory(getattr(task[2], "memory_limit_mb", None))
@@ -533,6 +540,8 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     parts = [results[str(f)] for f in files]
     if getattr(settings, "preview_images", False):
         _write_previews(parts, out_dir, settings, timeout)
+    if getattr(settings, "validate_gltf", False):
+        _validate_outputs(parts)
     report = {
         "prep_version": __version__,
         "settings": _settings_dict(settings),
@@ -554,6 +563,32 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
 
         write_html(report, out_dir / "report.html")
     return report
+
+
+def _validate_outputs(parts: list[dict]) -> None:
+    """The Khronos glTF-Validator over every output (one node process for all): each ok
+    entry gets "validation": {"errors", "warnings", "infos", "codes" (of the errors and
+    warnings)}, or {"skipped": why} where the validator is not installed."""
+    from .validate import validate_gltf, validator_problem
+
+    ok = [p for p in parts if p["status"] == "ok" and p.get("output")]
+    if not ok:
+        return
+    problem = validator_problem()
+    if problem:
+        for p in ok:
+            p["validation"] = {"skipped": problem}
+        return
+    try:
+        reports = validate_gltf([p["output"] for p in ok])
+    except PrepError as err:
+        for p in ok:
+            p["validation"] = {"skipped": str(err)}
+        return
+    for p in ok:
+        r = reports[p["output"]]
+        p["validation"] = {"errors": r["numErrors"], "warnings": r["numWarnings"], "infos": r["numInfos"],
+                           "codes": sorted({m.get("code") for m in r["messages"] if m.get("severity", 3) <= 1})}
 
 
 def _write_previews(parts: list[dict], out_dir: Path, settings, timeout: float) -> None:

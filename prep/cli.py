@@ -267,10 +267,19 @@ def _notes(report: dict) -> list[str]:
     that fell back to surface UVs, a mesher message (refinement stopped, faces unmeshed,
     a mesh over an untrimmed region)."""
     out = []
+    skipped = set()
     for p in report["parts"]:
         if p["status"] != "ok":
             continue
         name = Path(p["source"]).name
+        v = p.get("validation") or {}
+        if v.get("skipped"):
+            skipped.add(v["skipped"])
+        elif v.get("errors") or v.get("warnings"):
+            out.append(f"note: {name}: glTF-Validator: {v['errors']} errors, {v['warnings']} warnings "
+                       f"({', '.join(v['codes'])})")
+        if p.get("preview_error"):
+            out.append(f"note: {name}: no preview: {p['preview_error']}")
         for m in p["meshes"]:
             who = f"{name} / {m['name']}" if len(p["meshes"]) > 1 else name
             if m["healing"]["sew_bound_hit"]:
@@ -279,6 +288,7 @@ def _notes(report: dict) -> list[str]:
                 out.append(f"note: {who}: surface UVs instead of an atlas: {m['uv']['fallback_reason']}")
             if m["message"]:
                 out.append(f"note: {who}: {m['message']}")
+    out.extend(f"note: not validated: {why}" for why in sorted(skipped))
     return out
 
 

@@ -39,6 +39,14 @@ def _num(v, fmt: str) -> str:
     return "-" if v is None else format(v, fmt)
 
 
+def _validation(v: dict | None) -> str:
+    if not v:
+        return "-"
+    if v.get("skipped"):
+        return "not run"
+    return f"{v['errors']} / {v['warnings']}"
+
+
 def render_html(report: dict, out_dir: Path) -> str:
     """The page's HTML text."""
     t = report["totals"]
@@ -54,11 +62,12 @@ def render_html(report: dict, out_dir: Path) -> str:
                      _num(p.get("p99_deviation_mm"), ".4f"), _num(p.get("tolerance_mm"), "g"),
                      str(p.get("open_edges", "-")), _num(p.get("open_edge_length_mm"), ".1f"),
                      html.escape(", ".join(p.get("materials") or [])),
-                     f"{p['bytes']['total']:,}" if p.get("bytes") else "-"]
+                     f"{p['bytes']['total']:,}" if p.get("bytes") else "-",
+                     _validation(p.get("validation"))]
             error = ""
         else:
             status = "<b>FAILED</b>"
-            cells = ["-"] * 8
+            cells = ["-"] * 9
             error = html.escape(p.get("error") or "")
         seconds = _num(p.get("seconds"), ".1f")
         rows.append("<tr class=\"{}\"><td>{}</td><td>{}</td><td>{}</td>{}<td>{}</td><td>{}</td></tr>".format(
@@ -75,7 +84,7 @@ def render_html(report: dict, out_dir: Path) -> str:
 body {{ font-family: sans-serif; margin: 1.5em; }}
 table {{ border-collapse: collapse; }}
 td, th {{ border: 1px solid #bbb; padding: 0.3em 0.6em; text-align: right; vertical-align: middle; }}
-td:nth-child(2), td:nth-child(13) {{ text-align: left; }}
+td:nth-child(2), td:nth-child(14) {{ text-align: left; }}
 tr.failed {{ background: #fde8e8; }}
 </style></head><body>
 <h1>prep {html.escape(str(report.get("prep_version", "")))}: {t['ok']} of {t['files']} files converted</h1>
@@ -85,6 +94,7 @@ tr.failed {{ background: #fde8e8; }}
 <table>
 <tr><th></th><th>file</th><th>status</th><th>triangles</th><th>max dev mm</th><th>p99 mm</th>
 <th>tolerance mm</th><th>open edges</th><th>open mm</th><th>materials</th><th>bytes</th>
+<th>validator errors / warnings</th>
 <th>seconds</th><th>error</th></tr>
 {chr(10).join(rows)}
 </table>

@@ -558,7 +558,8 @@ def test_shipped_nightly_config():
     assert job.profile == "review"
     s = job.settings
     assert (s.chord_tolerance_mm, s.angle_deg, s.jobs, s.guarantee, s.mesh_algo) == (0.1, 20.0, 1, True, "delabella")
-    assert (s.max_triangles, s.max_seconds, s.validate_gltf, s.material) == (5_000_000, 300.0, False, None)
+    assert (s.max_triangles, s.max_seconds, s.validate_gltf, s.material) == (5_000_000, 300.0, True, None)
+    assert (s.lods, s.preview_images, s.report_html, s.cache, s.executor) == ((0.5, 0.1), True, True, True, "local")
     for name in ("rim", "Rim_FL", "felge_hinten", "Wheel_1"):
         assert s.for_part(name).chord_tolerance_mm == 0.05, name
     for name in ("body", "body_panel", "Karosserie", "Lackteil", "paint_shop"):
