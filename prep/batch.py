@@ -174,7 +174,9 @@ def convert_file(source: str, output: str, settings) -> dict:
         scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance,
                       materials=tuple(materials), part_extras=tuple(extras),
                       mm_per_repeat=settings.mm_per_repeat, up_axis=settings.up_axis,
-                      part_lods=tuple(lods) if any(lods) else ())
+                      part_lods=tuple(lods) if any(lods) else (),
+                      # Open surfaces show their back; closed solids never do (culling).
+                      double_sided=tuple(m["open_edges"] > 0 for m in meshes))
         t_w = time.perf_counter()
         sizes = write_scene(scene, output, fmt=settings.gltf_format)
         t_write = time.perf_counter() - t_w

@@ -157,23 +157,29 @@ class _Builder:
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
-    def material(self, rgba: tuple[float, float, float, float], preset=None) -> int:
-        """The glTF material for a CAD colour under a preset (None: plain, in the colour)."""
+    def material(self, rgba: tuple[float, float, float, float], preset=None,
+                 double_sided: bool = False) -> int:
+        """The glTF material for a CAD colour under a preset (None: plain, in the colour),
+        double-sided for open surfaces."""
         from .materials import PRESETS
 
         preset = preset or PRESETS["plain"]
         rgb = tuple(rgba[:3]) if preset.color is None else tuple(float(c) for c in preset.color)
-        look = (preset, rgb + (rgba[3],))
+        look = (preset, rgb + (rgba[3],), double_sided)
         index = self._material_index.get(look)
         if index is None:
             hexname = _hex_name(look[1])
             name = base = hexname if preset.name == "plain" else f"{preset.name} {hexname}"
+            if double_sided:
+                name = base = f"{base} two-sided"
             k = 1
             while name in self._material_names:  # colours closer than 1/255 share a hex
                 k += 1
                 name = f"{base}-{k}"
             self._material_names.add(name)
             self.materials.append(_material(self, preset, look[1], name))
+            if double_sided:
+                self.materials[-1]["doubleSided"] = True
             index = self._material_index[look] = len(self.materials) - 1
         return index
 
@@ -202,8 +208,9 @@ class _Builder:
             assert 0 <= part_index < len(scene.parts), f"node references part {part_index}"
             extras = scene.part_extras[part_index] if scene.part_extras else None
             levels = scene.part_lods[part_index] if scene.part_lods else ()
+            two = bool(scene.double_sided[part_index]) if scene.double_sided else False
             mesh, origin, lods = _add_mesh(self, scene.parts[part_index], scene.materials, extras,
-                                           tuple(p for p, _ in levels))
+                                           tuple(p for p, _ in levels), two)
             self._mesh_of_part[part_index] = (mesh, origin)
             self._lods_of_part[part_index] = (lods, [c for _, c in levels])
         return self._mesh_of_part[part_index]
@@ -396,7 +403,7 @@ def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
 
 
 def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | None = None,
-              lods: tuple = ()) -> tuple[int | None, np.ndarray, list[int]]:
+              lods: tuple = (), double_sided: bool = False) -> tuple[int | None, np.ndarray, list[int]]:
     """Add the mesh of `part` and one mesh per level in `lods` (Parts over the same
     vertices, `prep.lod`); return (mesh index or None, origin mm, the levels' mesh
     indices). A level's primitives reuse the full mesh's vertex accessors: it adds only an
@@ -476,7 +483,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
         primitives.append({
             "attributes": attributes,
             "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices"),
-            "material": b.material(rgba, preset),
+            "material": b.material(rgba, preset, double_sided),
         })
         by_group[int(g)] = (primitives[-1], used)
     mesh: dict = {"primitives": primitives}

@@ -128,6 +128,9 @@ class Scene:
             (provenance: part id, tolerance asked, deviation measured), or () for none.
         mm_per_repeat: mm of surface per TEXCOORD_0 unit (`prep.uv`), which sets the
             tiling of the materials' textures.
+        double_sided: per part, whether it is an open surface (sheet metal, a panel's
+            skin) whose back a viewer may see: its materials get glTF's doubleSided, so
+            viewers neither cull nor darken that side; () for all closed.
         part_lods: per part, its coarser levels as ((Part over the same vertices,
             screen coverage), ...) (`prep.lod`), or () for none.
         up_axis: which axis of the data is up: "z" (CAD's convention) makes the glTF writer
@@ -145,3 +148,4 @@ class Scene:
     mm_per_repeat: float = 100.0
     up_axis: str = "y"
     part_lods: tuple = ()
+    double_sided: tuple = ()

@@ -450,3 +450,18 @@ def test_extension_blocks_follow_the_documented_schema(wheels):
             else:
                 assert isinstance(value["index"], int) and value["index"] < len(wheels["doc"]["textures"])
     assert seen == {"ndf", "paint"}
+
+
+def test_open_surfaces_are_double_sided(tmp_path, validator):
+    """An open shell (the panel: 100+ open boundary edges) gets doubleSided materials, so
+    viewers show its back; a closed solid (the rim: 0 open edges) keeps back-face culling."""
+    got = {}
+    for name in ("body_panel.step", "rim.step"):
+        out = tmp_path / (Path(name).stem + ".glb")
+        entry = convert_file(str(SAMPLES / name), str(out), Settings(chord_tolerance_mm=1.0))
+        assert entry["status"] == "ok", entry["error"]
+        doc, _ = read_glb(out)
+        got[name] = ({m.get("doubleSided", False) for m in doc["materials"]}, entry["open_edges"])
+        assert_valid(validator, [out])
+    assert got["body_panel.step"][0] == {True} and got["body_panel.step"][1] > 0
+    assert got["rim.step"][0] == {False} and got["rim.step"][1] == 0

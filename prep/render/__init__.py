@@ -1,0 +1,20 @@
+"""prep's real-time renderer: glTF from prep (or anywhere) to shaded pictures, headless or in a
+window, with the study's two shaders (NDF brushed metal, metallic car paint) per pixel.
+
+In:  a .glb / .gltf path (or a `RenderScene`), an image size (w, h) in pixels, optional
+     camera angles (degrees), lights, environment.
+Out: (h, w, 3) or (h, w, 4) uint8 sRGB images (`render_file`, `render_scene`), or PNG files
+     (`preview_file`, written atomically).
+Units: the file's metres; angles in degrees.
+
+Entry points:
+    render_file(path, size=(w, h), ...) -> (h, w, 3|4) uint8
+    render_scene(scene, size=(w, h), ...) -> (h, w, 3|4) uint8
+    preview_file(path, out_png, size=(w, h), turntable=0, env=None, ...) -> [written paths]
+Modules: scene (glTF loading), renderer (moderngl passes), camera, lights, environment,
+reference (numpy twin of the shaders), cli (`prep preview`, `prep view`), window.
+"""
+
+from .api import preview_file, render_file, render_scene, turntable_paths
+
+__all__ = ["render_file", "render_scene", "preview_file", "turntable_paths"]
