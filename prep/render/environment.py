@@ -19,6 +19,17 @@ from prep.errors import PrepError
 FACE_NAMES = ("px", "nx", "py", "ny", "pz", "nz")
 
 
+def _frame(up) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(unit up, e1, e2): a right-handed orthonormal frame with e1, e2 horizontal."""
+    up = np.asarray(up, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    # Any axis not near `up` gives a horizontal direction by projection.
+    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = a - up * (a @ up)
+    e1 /= np.linalg.norm(e1)
+    return up, e1, np.cross(up, e1)
+
+
 def face_directions(size: int) -> np.ndarray:
     """(6, size, size, 3) unit directions through each texel centre of each cube face.
 
@@ -45,13 +56,7 @@ def studio(up=(0.0, 0.0, 1.0), size: int = 128) -> np.ndarray:
     towards the top, and four soft-box panels (key, fill, two strip lights), so that
     reflections show shape. (6, size, size, 3) float32 linear radiance.
     """
-    up = np.asarray(up, dtype=np.float64)
-    up = up / np.linalg.norm(up)
-    # A horizontal frame around `up` to place the panels.
-    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = a - up * (a @ up)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
+    up, e1, e2 = _frame(up)  # a horizontal frame around `up` to place the panels
     d = face_directions(size)
     h = d @ up                                     # sine of the elevation
     x, y = d @ e1, d @ e2
@@ -118,12 +123,7 @@ def from_equirect(path, up=(0.0, 0.0, 1.0), size: int = 256) -> np.ndarray:
     """
     img = _read_linear(Path(path))
     h, w = img.shape[:2]
-    up = np.asarray(up, dtype=np.float64)
-    up = up / np.linalg.norm(up)
-    a = np.array([1.0, 0.0, 0.0]) if abs(up[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = a - up * (a @ up)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(up, e1)
+    up, e1, e2 = _frame(up)
     d = face_directions(size).reshape(-1, 3)
     lon = np.arctan2(d @ e2, d @ e1)               # (-pi, pi], 0 at the image centre
     lat = np.arcsin(np.clip(d @ up, -1.0, 1.0))    # +pi/2 at the top row
