@@ -98,9 +98,14 @@ def output_names(files: list[Path], suffix: str = ".glb") -> list[str]:
     return names
 
 
-def convert_file(source: str, output: str, settings) -> dict:
+def convert_file(source: str, output: str, settings, hint: dict | None = None) -> dict:
     """Convert one file (runs inside a worker). Never raises for bad data: the entry
-    carries status "failed" and the one-line error."""
+    carries status "failed" and the one-line error.
+
+    `hint` ({"resolved": key, "entry": report entry}, from the cache) is the last run's
+    result for the same input under other settings: when the settings in effect for each
+    of this file's parts (`resolved_key`) are still the same, that entry is returned, marked
+    cached, without meshing anything."""
     from .cad import read_cad
     from .gltf import write_scene
     from .part import Scene
@@ -118,10 +123,15 @@ def convert_file(source: str, output: str, settings) -> dict:
         for node in model.nodes:
             if node.part is not None and node.name and node.name not in names[node.part]:
                 names[node.part].append(node.name)
+        part_settings = [settings.for_part(proto.name) for proto in model.prototypes]
+        resolved = resolved_key(model, names, part_settings)
+        if hint is not None and hint.get("resolved") == resolved:
+            return dict(hint["entry"], cached=True, resolved_key=resolved,
+                        seconds=time.perf_counter() - t0)
+        entry["resolved_key"] = resolved
         # Sew every prototype before meshing any: sewing's time bound forks a child, and
         # a fork is only safe before OCCT's mesher has started its thread pool.
         t_s = time.perf_counter()
-        part_settings = [settings.for_part(proto.name) for proto in model.prototypes]
         sewn = [_sew_prototype(proto, ps, model.max_edge_tolerance_mm)
                 for proto, ps in zip(model.prototypes, part_settings)]
         t_sew = time.perf_counter() - t_s
@@ -247,6 +257,20 @@ def _sew_prototype(proto, part_settings, file_tolerance_mm: float) -> dict:
         info["sewn"] = result
         info["proto"] = prototype_with_shape(proto, result)
     return info
+
+
+def resolved_key(model, names: list[list[str]], part_settings: list) -> str:
+    """sha256 of the settings in effect for each of a file's parts: its override applied
+    (`Settings.for_part`) and the presets its faces get, rather than every override and
+    rule of the run; so a change to the rim's override does not rebuild a file without a
+    rim. Run-wide settings are part of it through each part's settings key."""
+    per_part = []
+    for proto, nm, ps in zip(model.prototypes, names, part_settings):
+        presets = _face_presets(proto, tuple(nm), ps)
+        used = sorted({json.dumps(asdict(p), sort_keys=True, default=str) for p in presets})
+        own = dataclasses.replace(ps, material_rules=(), presets=(), material=None).key()
+        per_part.append([proto.name, own, used])
+    return hashlib.sha256(json.dumps(per_part, sort_keys=True).encode()).hexdigest()
 
 
 def _face_presets(proto, names: tuple[str, ...], part_settings) -> list:
@@ -506,15 +530,21 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     names = output_names(files, "." + settings.gltf_format)
     results: dict[str, dict] = {}
     keys: dict[str, str | None] = {}
+    contents: dict[str, str | None] = {}
     t0 = time.perf_counter()
     timeout = float(getattr(settings, "part_timeout_s", 900.0))
 
     def finish(entry: dict) -> None:
         entry.setdefault("cached", False)
-        if not entry["cached"] and entry.get("output") is not None and settings.cache:
+        resolved = entry.pop("resolved_key", None)
+        # A fresh conversion, or a last-run entry the worker found still right under
+        # today's overrides and rules (it then carries the resolved key): record it under
+        # today's key, so the next run finds it at once.
+        fresh = not entry["cached"] or resolved is not None
+        if fresh and entry.get("output") is not None and settings.cache:
             k = keys.get(entry["source"])
             if entry["status"] == "ok" and k is not None:
-                cache.store(entry["output"], k, entry)
+                cache.store(entry["output"], k, entry, contents.get(entry["source"]), resolved)
         results[entry["source"]] = entry
         if progress:
             progress(entry)
@@ -525,14 +555,17 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
         if settings.cache:
             t_k = time.perf_counter()
             try:
-                keys[src] = cache.key(src, settings)
+                keys[src], contents[src] = cache.keys(src, settings)
             except OSError:
-                keys[src] = None  # unreadable: the conversion reports why
+                keys[src] = contents[src] = None  # unreadable: the conversion reports why
             hit = None if force or keys[src] is None else cache.lookup(out, keys[src])
             if hit is not None:
                 finish(dict(hit, cached=True, seconds=time.perf_counter() - t_k))
                 continue
+            hint = None if force or contents[src] is None else cache.hint(out, contents[src])
             cache.forget(out)  # rebuilt now: a kill before the new record must not trust the old
+            todo.append((src, out, settings, hint))
+            continue
         todo.append((src, out, settings))
 
     if todo and (settings.executor == "dask" or settings.scheduler):

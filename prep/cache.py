@@ -7,10 +7,13 @@ Out: OUT/.prep-cache/<output name>.json per converted input, holding the key it 
 Units: none.
 
 The key is sha256 over: the input's content (not its name or mtime: a file copied or
-touched is the same input), `Settings.key()` (every setting that can change an output byte,
-per-part overrides and material rules included, so a changed rule rebuilds; the run-only
-settings such as jobs and the executor are left out) and prep's version (a new prep may
-write other bytes). A cache record is written only after its outputs are in place, so a run
+touched is the same input), `Settings.key()` (every setting that can change an output byte;
+the run-only settings such as jobs and the executor are left out) and prep's version (a new
+prep may write other bytes). Where only the per-part settings changed (an override, a
+material rule, a user preset), a second key without them finds the last run's record, and
+the worker, once it has read the file, compares the settings in effect for each of its
+parts (`prep.batch.resolved_key`): a new rim override does not rebuild a file without a
+rim. A cache record is written only after its outputs are in place, so a run
 killed between the two rebuilds that input next time rather than trusting a half-known
 state.
 """
@@ -38,10 +41,22 @@ def file_digest(path: str | os.PathLike) -> str:
     return h.hexdigest()
 
 
-def key(source: str | os.PathLike, settings) -> str:
-    """The cache key of converting `source` under `settings` with this prep."""
-    payload = {"input": file_digest(source), "settings": settings.key(), "prep": __version__}
-    return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+def keys(source: str | os.PathLike, settings) -> tuple[str, str]:
+    """(the cache key of converting `source` under `settings` with this prep, the same
+    without the per-part settings: overrides, material rules, user presets).
+
+    Two runs that differ only in the per-part settings may still give a file the same
+    settings in effect for each of its parts, which only the worker, having read the file,
+    can tell (`prep.batch.resolved_key`); the second key finds such a last run."""
+    import dataclasses
+
+    digest = file_digest(source)
+    run_wide = dataclasses.replace(settings, overrides=(), material_rules=(), presets=())
+    out = []
+    for name, s in (("settings", settings), ("run_wide", run_wide)):
+        payload = {"input": digest, name: s.key(), "prep": __version__}
+        out.append(hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest())
+    return out[0], out[1]
 
 
 def outputs_of(output: str | os.PathLike) -> list[Path]:
@@ -55,14 +70,20 @@ def _record_path(output: str | os.PathLike) -> Path:
     return out.parent / CACHE_DIR / (out.name + ".json")
 
 
-def lookup(output: str | os.PathLike, cache_key: str) -> dict | None:
-    """The report entry stored for `output` under `cache_key`, or None when there is none,
-    it was made under another key, or an output is missing or changed."""
+def _record(output) -> dict | None:
     try:
         record = json.loads(_record_path(output).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return None
-    if not isinstance(record, dict) or record.get("key") != cache_key:
+    return record if isinstance(record, dict) else None
+
+
+def lookup(output: str | os.PathLike, cache_key: str, field: str = "key") -> dict | None:
+    """The report entry stored for `output` under `cache_key` (matched against the
+    record's `field`: "key", or "content_key" for `hint`), or None when there is none, it
+    was made under another key, or an output is missing or changed."""
+    record = _record(output)
+    if record is None or record.get(field) != cache_key:
         return None
     files = record.get("outputs", {})
     for path in outputs_of(output):
@@ -75,9 +96,22 @@ def lookup(output: str | os.PathLike, cache_key: str) -> dict | None:
     return entry if isinstance(entry, dict) else None
 
 
-def store(output: str | os.PathLike, cache_key: str, entry: dict) -> None:
-    """Record that `output` (already written) is what `cache_key` produces."""
-    record = {"key": cache_key, "prep": __version__,
+def hint(output: str | os.PathLike, content: str) -> dict | None:
+    """{"resolved": the last run's resolved key, "entry": its entry} when the last run
+    converted the same input under the same run-wide settings and its outputs are intact;
+    the worker decides whether the per-part settings match too."""
+    entry = lookup(output, content, field="content_key")
+    record = _record(output) if entry is not None else None
+    if record is None or not record.get("resolved"):
+        return None
+    return {"resolved": record["resolved"], "entry": entry}
+
+
+def store(output: str | os.PathLike, cache_key: str, entry: dict, content: str | None = None,
+          resolved: str | None = None) -> None:
+    """Record that `output` (already written) is what `cache_key` produces (and, for
+    `hint`, its run-wide `content` key and the per-part `resolved` key)."""
+    record = {"key": cache_key, "content_key": content, "resolved": resolved, "prep": __version__,
               "outputs": {p.name: file_digest(p) for p in outputs_of(output) if p.is_file()},
               "entry": entry}
     path = _record_path(output)

@@ -245,3 +245,36 @@ def test_previews_in_the_report(tmp_path):
     before = png.stat().st_mtime_ns
     assert main(["batch", str(src), "-o", str(out), "-c", str(cfg), "--tolerance", TOL, "-q"]) == 0
     assert _report(out)["parts"][0]["cached"] and png.stat().st_mtime_ns == before
+
+
+def test_per_part_settings_rebuild_only_the_files_they_touch(tmp_path):
+    """A new override for rims rebuilds the rim and nothing else; a material rule that
+    gives the patches chrome rebuilds the patches only. Each rebuilt file equals a clean
+    run under the new settings, byte for byte."""
+    src, out = _inputs(tmp_path, ("rim.step", "patches.igs")), tmp_path / "out"
+    # The tolerance in the file, not as --tolerance: a flag would override the overrides.
+    base = f"tessellation:\n  chord_tolerance_mm: {TOL}\n"
+    cfg = tmp_path / "c.yaml"
+
+    def run(text: str, where: Path) -> dict[str, dict]:
+        cfg.write_text(base + text, encoding="utf-8")
+        assert main(["batch", str(src), "-o", str(where), "-c", str(cfg), "-q"]) == 0
+        return {Path(p["source"]).name: p for p in _report(where)["parts"]}
+
+    run("", out)
+    rim_override = "overrides:\n  - match: 'rim*'\n    chord_tolerance_mm: 0.5\n"
+    got = run(rim_override, out)
+    assert not got["rim.step"]["cached"] and got["patches.igs"]["cached"]
+    assert got["rim.step"]["tolerance_mm"] == 0.5
+    # The next run with the same settings finds both at once, no worker needed.
+    got = run(rim_override, out)
+    assert got["rim.step"]["cached"] and got["patches.igs"]["cached"]
+    # The rim keeps its brushed aluminium (as under the default rules); the patches change.
+    chrome = rim_override + ("materials:\n  rules:\n    - {name: '*rim*', preset: brushed_aluminium}\n"
+                             "    - {name: '*patch*', preset: chrome}\n    - {preset: plain}\n")
+    got = run(chrome, out)
+    assert got["rim.step"]["cached"] and not got["patches.igs"]["cached"]
+    assert got["patches.igs"]["materials"] == ["chrome"]
+    clean = tmp_path / "clean"
+    run(chrome, clean)
+    assert _outputs(out) == _outputs(clean)
