@@ -230,8 +230,12 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
     except PrepError as err:
         entry["error"] = str(err) if err.path else f"{source}: {err}"
     except MemoryError:
-        entry["error"] = f"{source}: out of memory"
+        entry["error"] = f"{source}: out of memory" + _limit_note(settings)
     except Exception as err:  # a bug or an unexpected kernel failure: report it, go on
+        if "OutOfMemory" in type(err).__name__:  # OCCT's Standard_OutOfMemory
+            entry["error"] = f"{source}: out of memory in OCCT" + _limit_note(settings)
+            entry["seconds"] = time.perf_counter() - t0
+            return entry
         last = traceback.extract_tb(err.__traceback__)[-1]
         entry["error"] = (f"{source}: internal error {type(err).__name__}: {err} "
                           f"(at {os.path.basename(last.filename)}:{last.lineno})").replace("\n", " ")
@@ -448,6 +452,11 @@ def _worker(conn) -> None:
         conn.send(entry)
 
 
+def _limit_note(settings) -> str:
+    limit = getattr(settings, "memory_limit_mb", None)
+    return f" (memory_limit_mb is {limit:g})" if limit else ""
+
+
 def _limit_memory(limit_mb: float | None) -> None:
     """Cap this process's data (heap and anonymous mappings) at `limit_mb`.
 
@@ -458,7 +467,18 @@ def _limit_memory(limit_mb: float | None) -> None:
     """
     if limit_mb is None:
         return
+    import importlib
     import resource
+
+    # Load the libraries first: their start-up allocations are not the file's, and
+    # OpenBLAS (under scipy) retries a failed allocation at load forever (seen: a worker
+    # spinning for 10 minutes under a 300 MB cap) instead of failing.
+    for name in ("scipy.linalg", "scipy.spatial", "prep.cad", "prep.heal", "prep.tessellate",
+                 "prep.weld", "prep.uv", "prep.tangents", "prep.gltf", "prep.lod", "pymeshlab"):
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            pass
 
     limit = int(limit_mb * 2**20)
     _, hard = resource.getrlimit(resource.RLIMIT_DATA)
