@@ -160,13 +160,14 @@ class Renderer:
     textures' maximum anisotropic filtering, None for 8 on hardware and 1 on Mesa's software
     rasterisers (llvmpipe spends about 8x longer on the paint shader's normal maps with 8x);
     two_sided: light back faces with the flipped normal for every material, as if all were
-    doubleSided (CAD panels are open shells, seen from both sides, and prep does not set
-    doubleSided); False keeps each material's own flag (back faces then shade with a normal
-    facing away, N.V < 0, the case the numerical guards exist for).
+    doubleSided (for files that leave open shells single-sided); False, the default, keeps
+    each material's own flag, as glTF says: prep marks its open surfaces doubleSided, and a
+    closed solid's back faces never show (where they do, they shade with a normal facing
+    away, N.V < 0, the case the numerical guards exist for).
     """
 
     def __init__(self, size=(800, 600), *, samples: int = 4, ctx=None, debug_geometry: bool = False,
-                 filtering: str = "trilinear", anisotropy: float | None = None, two_sided: bool = True):
+                 filtering: str = "trilinear", anisotropy: float | None = None, two_sided: bool = False):
         import moderngl
 
         self.moderngl = moderngl
