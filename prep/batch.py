@@ -785,12 +785,26 @@ def _run_dask(tasks: list[tuple], settings, jobs: int, timeout: float, finish) -
                         entry = _failed(src, f"{src}: the Dask task failed ({type(err).__name__}: "
                                              f"{str(err).splitlines()[0] if str(err) else ''})", None)
                     finish(entry)
+                # Let each Dask worker end its conversion process now, while it can: a
+                # worker shut down with one still waiting is killed after a grace period.
+                try:
+                    client.run(_stop_dask_slot)
+                except Exception:  # a worker already gone: nothing to stop there
+                    pass
         finally:
             if cluster is not None:
                 cluster.close()
 
 
 _DASK_SLOT = None
+
+
+def _stop_dask_slot() -> None:
+    """Run on each Dask worker at the end of a batch: stop its conversion process."""
+    global _DASK_SLOT
+    if _DASK_SLOT is not None:
+        _DASK_SLOT.stop()
+        _DASK_SLOT = None
 
 
 def _dask_task(task: tuple, timeout: float) -> dict:
