@@ -416,7 +416,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
         assert tri_face.min() >= 0 and tri_face.max() < part.n_faces, \
             f"part {part.name!r}: bad triangle_face"
     # Degenerate index triples render nothing and make the validator note them.
-    keep = (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
+    keep = _nondegenerate(tris)
     tris, tri_face = tris[keep], tri_face[keep]
     if not len(tris):
         return None, np.zeros(3), []  # a mesh needs >= 1 primitive; the node stays empty
@@ -433,13 +433,8 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     # Rounded so that the origin, hence the float32 data, doesn't wobble with the last bits.
     origin = np.round((lo + hi) / 2) + 0.0
 
-    # Colours (and materials) are resolved and made unique per B-rep face (few) rather
-    # than per triangle.
-    face_mat = (np.full(part.n_faces, -1.0, dtype=np.float32) if part.face_material is None
-                else np.asarray(part.face_material, dtype=np.float32))
-    keys, face_group = np.unique(np.column_stack([_face_colors(part), face_mat]), axis=0,
-                                 return_inverse=True)
-    group = face_group.reshape(-1)[tri_face]
+    keys, face_group = primitive_keys(part)
+    group = face_group[tri_face]
     present, first = np.unique(group, return_index=True)
     appearance = present[np.argsort(first, kind="stable")]  # primitives in order of first use
     rank = np.zeros(len(keys), dtype=np.uint16 if len(keys) <= 65535 else np.int64)
@@ -495,10 +490,9 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     lod_meshes = []
     for k, level in enumerate(lods, start=1):
         lod_tris = np.asarray(level.triangles, dtype=np.int64)
-        ok = (lod_tris[:, 0] != lod_tris[:, 1]) & (lod_tris[:, 1] != lod_tris[:, 2]) & \
-             (lod_tris[:, 0] != lod_tris[:, 2])
+        ok = _nondegenerate(lod_tris)
         lod_tris = lod_tris[ok]
-        lod_group = face_group.reshape(-1)[np.asarray(level.triangle_face)[ok]]
+        lod_group = face_group[np.asarray(level.triangle_face)[ok]]
         lod_prims = []
         for g in appearance:  # the full mesh's primitive order
             sub = lod_tris[lod_group == g]
@@ -516,6 +510,23 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
         b.meshes.append(lod_mesh)
         lod_meshes.append(len(b.meshes) - 1)
     return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes
+
+
+def primitive_keys(part: Part) -> tuple[np.ndarray, np.ndarray]:
+    """What splits a part into primitives: (keys (k, 5) float32, the distinct (RGBA, material
+    index or -1) of its faces, sorted; face_group (n_faces,) int64 index into keys).
+    Resolved per B-rep face (few) rather than per triangle; `prep.lod` groups by it too."""
+    face_mat = (np.full(part.n_faces, -1.0, dtype=np.float32) if part.face_material is None
+                else np.asarray(part.face_material, dtype=np.float32))
+    keys, face_group = np.unique(np.column_stack([_face_colors(part), face_mat]), axis=0,
+                                 return_inverse=True)
+    return keys, face_group.reshape(-1)
+
+
+def _nondegenerate(tris: np.ndarray) -> np.ndarray:
+    """(m,) bool: triangles with three distinct indices (the others render nothing, and the
+    validator notes them)."""
+    return (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
 
 
 def _face_colors(part: Part) -> np.ndarray:
@@ -577,9 +588,10 @@ def _f32_float(v: np.float32) -> float:
 
 
 def _hex_name(rgba: tuple[float, float, float, float]) -> str:
+    from .materials import srgb_encode
+
     def srgb8(c: float) -> int:
-        s = 12.92 * c if c <= 0.0031308 else 1.055 * c ** (1 / 2.4) - 0.055
-        return int(round(255 * min(max(s, 0.0), 1.0)))
+        return int(round(255 * srgb_encode(c)))
 
     name = "#" + "".join(f"{srgb8(c):02x}" for c in rgba[:3])
     return name + f"{int(round(255 * rgba[3])):02x}" if rgba[3] < 1 else name
@@ -633,12 +645,10 @@ def _png(b: _Builder, kind: str, *args) -> bytes:
 
 
 def _ndf_scale(preset, png: bytes) -> float:
-    """D = scale * texel with D integrating to 1 over the unit disk of (H.T, H.B)."""
-    if preset.ndf_texture is None:
-        from .textures import ndf_gaussian
+    """D = scale * texel with D integrating to 1 over the unit disk of (H.T, H.B).
 
-        return ndf_gaussian(preset.ndf_size, preset.ndf_sigma_t, preset.ndf_sigma_b,
-                            preset.ndf_angle_deg)[1]
+    From the PNG's own texels, generated or painted alike: the 16-bit values written, not
+    the floats they were quantised from, are what a renderer multiplies."""
     from .textures import decode_png
 
     texel = decode_png(png)

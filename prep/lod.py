@@ -56,22 +56,21 @@ class LodInfo:
 
 def group_keys(part: Part) -> np.ndarray:
     """(n_triangles,) int64: the primitive group of each triangle (colour and material of
-    its face), numbered by first appearance, as `prep.gltf` groups primitives."""
-    colors = np.asarray(part.face_colors, dtype=np.float32)
-    mats = (np.full(part.n_faces, -1.0, dtype=np.float32) if part.face_material is None
-            else np.asarray(part.face_material, dtype=np.float32))
-    keys = np.column_stack([np.nan_to_num(colors, nan=-2.0), mats])
-    _, face_group = np.unique(keys, axis=0, return_inverse=True)
-    return face_group.reshape(-1)[np.asarray(part.triangle_face)]
+    its face), the groups `prep.gltf` writes one primitive each for."""
+    from .gltf import primitive_keys
+
+    return primitive_keys(part)[1][np.asarray(part.triangle_face)]
 
 
-def simplify(part: Part, ratio: float) -> Part:
-    """`part` with about `ratio` of its triangles, per primitive group, borders locked."""
+def simplify(part: Part, ratio: float, group: np.ndarray | None = None) -> Part:
+    """`part` with about `ratio` of its triangles, per primitive group, borders locked.
+    `group` is `group_keys(part)`, computed here when not given."""
     import meshoptimizer
 
     assert 0 < ratio < 1, ratio
     tris = np.asarray(part.triangles)
-    group = group_keys(part)
+    if group is None:
+        group = group_keys(part)
     # float32 relative to the part's centre: meshoptimizer takes float32, and far from the
     # origin absolute coordinates would lose the sub-micrometre steps the mesh has.
     pos = np.asarray(part.positions)
@@ -97,28 +96,36 @@ def simplify(part: Part, ratio: float) -> Part:
     return dataclasses.replace(part, triangles=triangles, triangle_face=faces)
 
 
-def hausdorff_mm(a: Part, b: Part) -> float:
-    """Symmetric Hausdorff distance between two meshes over the same vertices, mm
-    (pymeshlab's sampling filter, vertices, edges and faces, both directions)."""
+def _meshlab(p: Part):
+    """A pymeshlab Mesh of the vertices `p`'s triangles use."""
     import pymeshlab
 
-    def mesh(p: Part):
-        used = np.unique(np.asarray(p.triangles))
-        remap = np.full(len(p.positions), -1, dtype=np.int64)
-        remap[used] = np.arange(len(used))
-        return pymeshlab.Mesh(vertex_matrix=np.asarray(p.positions)[used],
-                              face_matrix=remap[np.asarray(p.triangles)].astype(np.int32))
+    used = np.unique(np.asarray(p.triangles))
+    remap = np.full(len(p.positions), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return pymeshlab.Mesh(vertex_matrix=np.asarray(p.positions)[used],
+                          face_matrix=remap[np.asarray(p.triangles)].astype(np.int32))
+
+
+def hausdorff_mm(a: Part, b: Part, meshes=None) -> float:
+    """Symmetric Hausdorff distance between two meshes over the same vertices, mm
+    (pymeshlab's sampling filter, vertices, edges and faces, both directions).
+    `meshes`: a pymeshlab MeshSet already holding `a` as its mesh 0 (`build_lods` keeps
+    one, so the full mesh is converted once for all levels)."""
+    import pymeshlab
 
     if not (len(a.triangles) and len(b.triangles)):
         return 0.0
-    ms = pymeshlab.MeshSet()
-    ms.add_mesh(mesh(a))
-    ms.add_mesh(mesh(b))
+    if meshes is None:
+        meshes = pymeshlab.MeshSet()
+        meshes.add_mesh(_meshlab(a))
+    meshes.add_mesh(_meshlab(b))
+    level = meshes.mesh_number() - 1
     samples = int(min(max(2 * len(a.triangles), 20_000), 1_000_000))
     worst = 0.0
-    for sampled, target in ((1, 0), (0, 1)):
-        r = ms.get_hausdorff_distance(sampledmesh=sampled, targetmesh=target, samplevert=True,
-                                      sampleedge=True, sampleface=True, samplenum=samples)
+    for sampled, target in ((level, 0), (0, level)):
+        r = meshes.get_hausdorff_distance(sampledmesh=sampled, targetmesh=target, samplevert=True,
+                                          sampleedge=True, sampleface=True, samplenum=samples)
         worst = max(worst, float(r["max"]))
     return worst
 
@@ -127,11 +134,17 @@ def build_lods(part: Part, ratios: tuple[float, ...]) -> list[tuple[Part, LodInf
     """The levels for `ratios` (decreasing), each measured against the full mesh."""
     pos = np.asarray(part.positions)
     diag = float(np.linalg.norm(pos.max(axis=0) - pos.min(axis=0))) if len(pos) else 0.0
+    import pymeshlab
+
+    group = group_keys(part)  # the same for every level
+    meshes = pymeshlab.MeshSet()
+    if part.n_triangles:
+        meshes.add_mesh(_meshlab(part))
     out = []
     for ratio in ratios:
         t0 = time.perf_counter()
-        level = simplify(part, ratio)
-        h = hausdorff_mm(part, level)
+        level = simplify(part, ratio, group)
+        h = hausdorff_mm(part, level, meshes)
         # Projected error in pixels = h / diag * coverage * REFERENCE_PIXELS; at most 1.
         coverage = 1.0 if h <= 0 else min(1.0, diag / (h * REFERENCE_PIXELS))
         out.append((level, LodInfo(float(ratio), int(level.n_triangles), h, coverage,
