@@ -578,11 +578,10 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
                 keys[src], contents[src] = cache.keys(src, settings)
             except OSError:
                 keys[src] = contents[src] = None  # unreadable: the conversion reports why
-            hit = None if force or keys[src] is None else cache.lookup(out, keys[src])
+            hit, hint = (None, None) if force else cache.find(out, keys[src], contents[src])
             if hit is not None:
                 finish(dict(hit, cached=True, seconds=time.perf_counter() - t_k))
                 continue
-            hint = None if force or contents[src] is None else cache.hint(out, contents[src])
             cache.forget(out)  # rebuilt now: a kill before the new record must not trust the old
             todo.append((src, out, settings, hint))
             continue
@@ -594,7 +593,7 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
         _run_local(todo, jobs, timeout, finish, started)
     parts = [results[str(f)] for f in files]
     if getattr(settings, "preview_images", False):
-        _write_previews(parts, out_dir, settings, timeout)
+        _write_previews(parts, out_dir, settings)
     if getattr(settings, "validate_gltf", False):
         _validate_outputs(parts)
     report = {
@@ -646,7 +645,7 @@ def _validate_outputs(parts: list[dict]) -> None:
                            "codes": sorted({m.get("code") for m in r["messages"] if m.get("severity", 3) <= 1})}
 
 
-def _write_previews(parts: list[dict], out_dir: Path, settings, timeout: float) -> None:
+def _write_previews(parts: list[dict], out_dir: Path, settings) -> None:
     """A preview PNG per converted output (OUT/previews/<stem>.png), drawn by prep's
     renderer in a process of its own: a GL driver that crashes or hangs costs the
     pictures, not the batch. Each entry gets "preview": its path, or None with
@@ -670,7 +669,7 @@ def _write_previews(parts: list[dict], out_dir: Path, settings, timeout: float) 
     proc = ctx.Process(target=_render_previews, args=(todo, (settings.preview_width, settings.preview_height),
                                                       errors))
     proc.start()
-    proc.join(timeout=max(60.0, 10.0 * len(todo)) if timeout else None)
+    proc.join(timeout=max(60.0, 10.0 * len(todo)))  # a minute, or 10 s a picture
     if proc.is_alive():
         proc.kill()
         proc.join()

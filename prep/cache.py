@@ -1,8 +1,8 @@
 """The incremental-run cache: which outputs of the last run still hold for this one.
 
 In:  an input CAD file, the `Settings` in effect, the output path(s) a conversion wrote.
-Out: OUT/.prep-cache/<output name>.json per converted input, holding the key it was made
-     under, the report entry, and the sha256 of every output file; `lookup` returns the
+Out: OUT/.prep-cache/<output name>.json per converted input, holding the keys it was made
+     under, the report entry, and the sha256 of every output file; `find` returns the
      entry when the key matches and every output is still there, byte for byte.
 Units: none.
 
@@ -78,39 +78,34 @@ def _record(output) -> dict | None:
     return record if isinstance(record, dict) else None
 
 
-def lookup(output: str | os.PathLike, cache_key: str, field: str = "key") -> dict | None:
-    """The report entry stored for `output` under `cache_key` (matched against the
-    record's `field`: "key", or "content_key" for `hint`), or None when there is none, it
-    was made under another key, or an output is missing or changed."""
+def find(output: str | os.PathLike, cache_key: str, content: str) -> tuple[dict | None, dict | None]:
+    """What the last run left for `output`, with its record read and its outputs hashed
+    once: (the report entry, when it was made under `cache_key`; else a hint
+    {"resolved": its resolved key, "entry": its entry}, when it was made under the same
+    run-wide `content` key, for the worker to decide whether the per-part settings match
+    too). Both None when there is no record, it fits neither key, or an output is missing
+    or changed since (then rebuild rather than report stale bytes)."""
     record = _record(output)
-    if record is None or record.get(field) != cache_key:
-        return None
+    if record is None or cache_key is None:
+        return None, None
+    exact = record.get("key") == cache_key
+    near = not exact and content is not None and record.get("content_key") == content \
+        and bool(record.get("resolved"))
+    entry = record.get("entry")
+    if not (exact or near) or not isinstance(entry, dict):
+        return None, None
     files = record.get("outputs", {})
     for path in outputs_of(output):
         want = files.get(path.name)
-        if not path.is_file() or want is None:
-            return None
-        if want != file_digest(path):
-            return None  # edited or replaced since: rebuild rather than report stale bytes
-    entry = record.get("entry")
-    return entry if isinstance(entry, dict) else None
-
-
-def hint(output: str | os.PathLike, content: str) -> dict | None:
-    """{"resolved": the last run's resolved key, "entry": its entry} when the last run
-    converted the same input under the same run-wide settings and its outputs are intact;
-    the worker decides whether the per-part settings match too."""
-    entry = lookup(output, content, field="content_key")
-    record = _record(output) if entry is not None else None
-    if record is None or not record.get("resolved"):
-        return None
-    return {"resolved": record["resolved"], "entry": entry}
+        if not path.is_file() or want is None or want != file_digest(path):
+            return None, None
+    return (entry, None) if exact else (None, {"resolved": record["resolved"], "entry": entry})
 
 
 def store(output: str | os.PathLike, cache_key: str, entry: dict, content: str | None = None,
           resolved: str | None = None) -> None:
     """Record that `output` (already written) is what `cache_key` produces (and, for
-    `hint`, its run-wide `content` key and the per-part `resolved` key)."""
+    `find`'s hint, its run-wide `content` key and the per-part `resolved` key)."""
     record = {"key": cache_key, "content_key": content, "resolved": resolved, "prep": __version__,
               "outputs": {p.name: file_digest(p) for p in outputs_of(output) if p.is_file()},
               "entry": entry}

@@ -186,7 +186,9 @@ def _report(path: Path, *, quiet: bool) -> int:
     report_path = path / "report.json" if path.is_dir() else path
     try:
         report = json.loads(report_path.read_text(encoding="utf-8"))
-        report["parts"], report["totals"]  # noqa: B018 (the two keys the page needs)
+        if not (isinstance(report, dict) and isinstance(report.get("parts"), list)
+                and isinstance(report.get("totals"), dict)):
+            raise ValueError("no parts list and totals")
     except FileNotFoundError:
         raise ConfigError(f"{report_path}: no such report (run prep batch or prep nightly first)") from None
     except (OSError, ValueError, KeyError, TypeError) as err:

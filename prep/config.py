@@ -110,8 +110,8 @@ import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
 from .errors import ConfigError, TessellationError
-from .materials import (DEFAULT_RULES, MODELS, PRESET_FIELDS, PRESETS, TANGENT_SOURCES, Preset, Rule,
-                        derive, parse_color)
+from .materials import (DEFAULT_PRESET, DEFAULT_RULES, MODELS, PRESET_FIELDS, PRESETS, TANGENT_SOURCES,
+                        Preset, Rule, derive, parse_color)
 
 if TYPE_CHECKING:  # prep.tessellate imports OCP, which a config check should not need
     from .tessellate import MeshSettings
@@ -984,14 +984,14 @@ def _materials(doc: _Doc, node: Node, base_dir: str) -> dict[str, object]:
     entries = doc.entries(node, "materials")
     doc.check_keys(entries, ("presets", "rules"), "materials")
     out: dict[str, object] = {}
-    table = dict(PRESETS)
+    table = doc.presets  # the built-in presets, then the file's as they are read
     if "presets" in entries:
         user = []
         for name, (kn, vn, _) in doc.entries(entries["presets"][1], "materials.presets").items():
             path = f"materials.presets.{name}"
             fields = doc.entries(vn, path, "a mapping of preset fields")
             doc.check_keys(fields, ("base",) + tuple(PRESET_FIELDS), path)
-            base = DEFAULT_PRESET_NAME
+            base = DEFAULT_PRESET
             if "base" in fields:
                 base = doc.scalar(fields["base"][1], f"{path}.base")
                 if base not in table:
@@ -1000,7 +1000,7 @@ def _materials(doc: _Doc, node: Node, base_dir: str) -> dict[str, object]:
             values = {k: _preset_value(doc, v, _join(path, k), k, base_dir)
                       for k, (_, v, _) in fields.items() if k != "base"}
             preset = derive(name, table[base], values)
-            table[name] = doc.presets[name] = preset
+            table[name] = preset
             user.append(preset)
         out["presets"] = tuple(user)
     if "rules" in entries:
@@ -1046,9 +1046,6 @@ def _materials(doc: _Doc, node: Node, base_dir: str) -> dict[str, object]:
             rules.append(Rule(preset, **kw))
         out["material_rules"] = tuple(rules)
     return out
-
-
-DEFAULT_PRESET_NAME = "plain"
 
 
 def _build_settings(doc: _Doc, top, profile: str | None, allowed_top: tuple[str, ...],

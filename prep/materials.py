@@ -141,13 +141,6 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
 PRESET_FIELDS = {f.name: f.type for f in dataclasses.fields(Preset) if f.name != "name"}
 
 
-def with_user_presets(user: tuple[Preset, ...]) -> dict[str, Preset]:
-    """The built-in presets updated with the user's (a user preset may shadow one)."""
-    out = dict(PRESETS)
-    out.update({p.name: p for p in user})
-    return out
-
-
 def derive(name: str, base: Preset, fields: dict) -> Preset:
     """A user preset: `base` with `fields` replaced (checked by the config)."""
     return dataclasses.replace(base, name=name, **fields)
@@ -193,8 +186,8 @@ class Rule:
         if self.colors:
             if rgb is None:
                 return False
-            s = [_srgb(c) for c in rgb]
-            if not any(max(abs(a - _srgb(b)) for a, b in zip(s, want)) <= self.color_tolerance
+            s = [srgb_encode(c) for c in rgb]
+            if not any(max(abs(a - srgb_encode(b)) for a, b in zip(s, want)) <= self.color_tolerance
                        for want in self.colors):
                 return False
         if self.layers and not any(fnmatch.fnmatchcase(layer.casefold(), g.casefold())
@@ -246,7 +239,8 @@ def needs(preset: Preset | None, tangent_source: str | None = None,
     return base
 
 
-def _srgb(c: float) -> float:
+def srgb_encode(c: float) -> float:
+    """The sRGB encoding (0..1) of a linear channel value, clamped to [0, 1] first."""
     c = min(max(float(c), 0.0), 1.0)
     return 12.92 * c if c <= 0.0031308 else 1.055 * c ** (1 / 2.4) - 0.055
 
