@@ -19,9 +19,9 @@ $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 
-.tools/.installed: prep/validator/package.json prep/validator/package-lock.json
+.tools/.installed: prep/gltf/validator/package.json prep/gltf/validator/package-lock.json
 	@command -v npm >/dev/null 2>&1 || { apt-get update -qq && apt-get install -y -qq nodejs npm; }
-	mkdir -p .tools && cp prep/validator/package.json prep/validator/package-lock.json .tools/ && npm ci --prefix .tools --no-audit --no-fund
+	mkdir -p .tools && cp prep/gltf/validator/package.json prep/gltf/validator/package-lock.json .tools/ && npm ci --prefix .tools --no-audit --no-fund
 	touch $@
 
 # Debian's Chromium, the browser tests/test_viewer.py drives through playwright-core

@@ -8,7 +8,7 @@ Out: a table on stdout (open-edge length with plain meshing and with prep's sewi
 Units: mm, seconds.
 
 Run: .venv/bin/python bench/cracks.py [--tolerance MM] [--jobs N]
-Both runs go through `prep.batch.run_batch` in this one process, on the same files, with
+Both runs go through `prep.jobs.batch.run_batch` in this one process, on the same files, with
 the same chord tolerance; the baseline is the same pipeline with sew and weld off, i.e.
 each face meshed by BRepMesh on its own and vertices merged only where they coincide
 (1e-9 of the part size), which is what a converter built on plain BRepMesh writes.
@@ -26,8 +26,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from prep.batch import run_batch  # noqa: E402
-from prep.config import Settings  # noqa: E402
+from prep.jobs.batch import run_batch  # noqa: E402
+from prep.config.settings import Settings  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "cad_corpus"
 SUBSET = ("occt/bearing.iges", "occt/hammer.iges", "occt/BIGES.igs", "gmsh/model1.igs",

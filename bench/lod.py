@@ -1,6 +1,6 @@
 """Levels of detail from prep's full-resolution meshes: three simplifiers side by side.
 
-In:  full-resolution meshes from prep (`prep.batch.convert_file`, guarantee on, chord
+In:  full-resolution meshes from prep (`prep.jobs.batch.convert_file`, guarantee on, chord
      tolerance --tolerance, default 0.2 mm) of the rim and the body of
      sample_cad/wheel_assembly.step, sample_cad/body_panel.step (an open shell) and, when
      ../shared/cad_corpus is there, gmsh/917_fusee.stp and occt/trj7_k1-al-214.stp (an
@@ -65,10 +65,11 @@ MESHES = [("wheel rim", ROOT / "sample_cad/wheel_assembly.step", "rim"),
 
 def full_meshes(path: Path, tol: float) -> dict:
     """{prototype name: (positions (n, 3) mm, triangles (m, 3), texcoord (n, 2))}: prep's
-    healed full-resolution mesh of every prototype, with surface UVs (prep.uv)."""
-    import prep.batch as batch
-    from prep.config import Settings
-    from prep.uv import UVSettings, texcoords
+    healed full-resolution mesh of every prototype, with surface UVs (prep.mesh.uv)."""
+    import prep.jobs.batch as batch
+    from prep.config.settings import Settings
+    from prep.kernel.surface import FaceSurfaces
+    from prep.mesh.uv import UVSettings, texcoords
 
     got = []
     orig = batch._mesh_prototype
@@ -92,7 +93,7 @@ def full_meshes(path: Path, tol: float) -> dict:
         raise RuntimeError(entry["error"])
     out = {}
     for proto, part in got:
-        p2, _ = texcoords(part, proto.faces, UVSettings(mode="surface"))
+        p2, _ = texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface"))
         # Writable copies: prep's Part arrays are frozen, and fast-simplification's binding
         # refuses read-only arrays.
         out[proto.name] = (np.array(p2.positions, dtype=np.float64), np.array(p2.triangles, dtype=np.int64),
@@ -116,7 +117,7 @@ def _edges(tri: np.ndarray, labels: np.ndarray):
 def boundary_info(pos: np.ndarray, tri: np.ndarray) -> dict:
     """Geometric open edges (by merged position) and UV seam edges (open by index, closed
     by position): lengths in mm and the open edges' vertex pairs."""
-    from prep.weld import coincidence_eps, merge_coincident
+    from prep.mesh.edges import coincidence_eps, merge_coincident
 
     plab = merge_coincident(pos, coincidence_eps(pos))
     _, pc, pv = _edges(tri, plab)

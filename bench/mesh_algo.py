@@ -21,8 +21,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from prep.cad import read_cad  # noqa: E402
-from prep.tessellate import MeshSettings, mesh_prototype  # noqa: E402
+from prep.kernel.read import read_cad  # noqa: E402
+from prep.kernel.tessellate import MeshSettings, mesh_prototype  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "cad_corpus"
 FILES = [ROOT / "sample_cad" / n for n in ("rim.step", "body_panel.step", "patches.igs")] + [

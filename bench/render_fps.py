@@ -37,7 +37,7 @@ from prep.render import camera as cammod  # noqa: E402
 from prep.render.lights import studio_rig  # noqa: E402
 from prep.render.renderer import Renderer  # noqa: E402
 from prep.render.scene import Material, build_scene  # noqa: E402
-from prep.textures import (flake_normals, ndf_gaussian, normals_to_rgb8,  # noqa: E402
+from prep.materials.textures import (flake_normals, ndf_gaussian, normals_to_rgb8,  # noqa: E402
                            orange_peel_normals, paint_lut)
 
 STUDY_FPS = 6.6

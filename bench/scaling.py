@@ -23,8 +23,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from prep.batch import run_batch  # noqa: E402
-from prep.config import Settings  # noqa: E402
+from prep.jobs.batch import run_batch  # noqa: E402
+from prep.config.settings import Settings  # noqa: E402
 
 CORPUS = ROOT.parent / "shared" / "cad_corpus"
 # Mid-sized parts that each take seconds, none minutes, so the run stays short.

@@ -12,15 +12,15 @@ Units: mm for tolerances, deviations and lengths; seconds; bytes; triangles as d
 Run: .venv/bin/python bench/tradeoff.py [--tolerance MM ...] [--max-triangles N] [--quick]
 
 What is measured, per file and requested tolerance t:
-  * prep: `prep.batch.convert_file` (the batch's own per-file path, in a worker process
+  * prep: `prep.jobs.batch.convert_file` (the batch's own per-file path, in a worker process
     like the batch's, guarantee mode on, no texture material: cascadio writes no UVs or
     tangents either). Its report gives triangles, bytes per attribute, seconds per stage
     (read, sew, mesh, measure, weld, write) and its own measured deviation. Stages the report
     folds together are timed here by wrapping prep's stage functions in the worker (no
     change to prep): "heal" (degenerate removal, T-junction zipping, hole filling) and
-    "weld" (vertex welding, `prep.weld._weld`) inside `prep.weld.heal_mesh`; "uv" and
-    "tangents" by running prep's stages for a brushed-metal material (`prep.uv.texcoords`
-    in surface mode, `prep.tangents.with_tangents` along the exact surface's u) on the
+    "weld" (vertex welding, `prep.mesh.heal._weld`) inside `prep.mesh.heal.heal_mesh`; "uv" and
+    "tangents" by running prep's stages for a brushed-metal material (`prep.mesh.uv.texcoords`
+    in surface mode, `prep.mesh.tangents.with_tangents` along the exact surface's u) on the
     very parts prep wrote, and writing that textured GLB to get the TEXCOORD_0 / TANGENT
     bytes. prep runs with material "plain" (no UVs or tangents, which cascadio does not
     write either), and that untextured end-to-end time is the one in the ratios; the
@@ -30,10 +30,10 @@ What is measured, per file and requested tolerance t:
     own OCCT 8.0, kept out of the measuring process).
   * both GLBs are then read back here into world space (mm) and measured the same way:
     triangle centroids and edge midpoints, each projected onto the exact B-rep surfaces
-    with prep's own `prep.tessellate.distances` (analytic distance for planes, cylinders,
+    with prep's own `prep.kernel.tessellate.distances` (analytic distance for planes, cylinders,
     cones, spheres and tori, OCCT Newton projection otherwise); see `ShapeDistance` for how
     a sample finds its face when the mesh carries no face ids. Open edges are counted with
-    prep's `prep.weld.edge_stats` at the coincidence distance (`coincidence_eps`).
+    prep's `prep.mesh.edges.edge_stats` at the coincidence distance (`coincidence_eps`).
   * N / N_ideal: see `IdealCount` for the formula and its constants.
 
 Per-part limits: a file's sweep goes from coarse to fine and stops before a tolerance at
@@ -86,11 +86,11 @@ ATTRS = ("POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices")
 
 def _prep_job(source: str, tol: float, out_dir: str) -> dict:
     """Convert one file with prep at chord tolerance `tol` (runs in a worker process)."""
-    import prep.batch as batch
-    import prep.gltf as gltf
-    import prep.tangents as tangents
-    import prep.weld as weld
-    from prep.config import Settings
+    import prep.jobs.batch as batch
+    import prep.gltf.write as gltf
+    import prep.mesh.tangents as tangents
+    import prep.mesh.heal as weld
+    from prep.config.settings import Settings
 
     # Timers around the stage functions convert_file reaches through module attributes
     # (it imports them at call time, so replacing the attribute is enough); prep itself is
@@ -135,14 +135,15 @@ def _prep_job(source: str, tol: float, out_dir: str) -> dict:
             # The textured variant, on the parts just written: surface UVs and exact
             # surface-u tangents (the brushed-metal stages). xatlas, the paint's UVs, is
             # left out: its cost is bounded per part by uv_max_seconds and in the README.
-            from prep.uv import UVSettings, texcoords
+            from prep.kernel.surface import FaceSurfaces
+            from prep.mesh.uv import UVSettings, texcoords
 
             textured = []
             for proto, part, ps in seen["mesh_calls"]:
                 t0 = time.perf_counter()
-                p2, _ = texcoords(part, proto.faces, UVSettings(mode="surface", mm_per_repeat=ps.mm_per_repeat))
+                p2, _ = texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=ps.mm_per_repeat))
                 t1 = time.perf_counter()
-                p2 = tangents.with_tangents(p2, "surface_u", proto.faces)
+                p2 = tangents.with_tangents(p2, "surface_u", FaceSurfaces(proto.faces))
                 t2 = time.perf_counter()
                 extra["uv"] += t1 - t0
                 extra["tangents"] += t2 - t1
@@ -320,7 +321,7 @@ class ShapeDistance:
 
     Why this and not prep's per-face measurement directly: prep knows which B-rep face
     each of its triangles came from and projects the samples onto that face's surface
-    (`prep.tessellate.measure`, via `distances`). cascadio's GLB merges all faces of a
+    (`prep.kernel.tessellate.measure`, via `distances`). cascadio's GLB merges all faces of a
     part into one primitive, so that mapping is gone. Projecting every sample onto every
     face (BRepExtrema_DistShapeShape per point) would be exact but costs milliseconds per
     point, hours for a sweep. So each sample looks up its candidate faces among the nearest
@@ -420,7 +421,7 @@ class ShapeDistance:
 
     def measure(self, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
         """Deviation (s,) mm of every triangle centroid and unique edge midpoint."""
-        from prep.tessellate import distances
+        from prep.kernel.tessellate import distances
 
         p = positions
         t = triangles
@@ -622,7 +623,7 @@ class IdealCount:
 # =========================================================================== the sweep
 
 def _fmt_of(path: Path) -> str:
-    from prep.cad import sniff_format
+    from prep.kernel.formats import sniff_format
     return sniff_format(path)
 
 
@@ -643,7 +644,7 @@ def _diag(p: np.ndarray) -> float:
 
 
 def _mesh_numbers(mesh: dict, dist: ShapeDistance) -> dict:
-    from prep.weld import coincidence_eps, edge_stats
+    from prep.mesh.edges import coincidence_eps, edge_stats
 
     t0 = time.perf_counter()
     d = dist.measure(mesh["positions"], mesh["triangles"])
@@ -660,7 +661,7 @@ def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, c
     fmt = _fmt_of(path)
     t0 = time.perf_counter()
     shape = read_shape(path, fmt)
-    from prep.tessellate import shape_diagonal
+    from prep.kernel.tessellate import shape_diagonal
     diag = shape_diagonal(shape)
     dist = ShapeDistance(shape, diag)
     ideal = IdealCount(shape, dist.face_diag)

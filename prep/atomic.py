@@ -12,7 +12,7 @@ import os
 import secrets
 from pathlib import Path
 
-from .errors import PrepError
+from prep.errors import PrepError
 
 
 def write_atomically(path: Path, parts: list[bytes], *, what: str = "output") -> None:

@@ -2,7 +2,7 @@
 `prep view`, `prep --version`.
 
 In:  argv.
-Out: files under the output directory (see `prep.batch`), a summary table on stdout,
+Out: files under the output directory (see `prep.jobs.batch`), a summary table on stdout,
      progress and errors on stderr, and an exit code:
          0  every file converted
          1  some files failed (the others are written)
@@ -16,8 +16,8 @@ import logging
 import sys
 from pathlib import Path
 
-from . import __version__
-from .errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, ConfigError, PrepError
+from prep import __version__
+from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, ConfigError, PrepError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _register_render(sub) -> None:
     """`prep preview` and `prep view`, from the renderer (prep/render/cli.py)."""
     try:
-        from .render.cli import register
+        from prep.render.cli import register
     except ImportError:  # the renderer is optional at import time (moderngl missing)
         return
     register(sub)
@@ -146,8 +146,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(args) -> int:
-    from .cad import find_cad_files
-    from .config import Settings, apply_cli, expand_inputs, load_job, load_settings
+    from prep.kernel.formats import find_cad_files
+    from prep.config.settings import Settings, apply_cli, expand_inputs, load_job, load_settings
 
     if args.command == "report":
         return _report(Path(args.report), quiet=args.quiet)
@@ -181,7 +181,7 @@ def _report(path: Path, *, quiet: bool) -> int:
     """`prep report OUT`: the summary table of a finished run, and its report.html again."""
     import json
 
-    from .report import write_html
+    from prep.report.html import write_html
 
     report_path = path / "report.json" if path.is_dir() else path
     try:
@@ -195,12 +195,14 @@ def _report(path: Path, *, quiet: bool) -> int:
         raise ConfigError(f"{report_path}: not a prep report.json ({type(err).__name__}: {err})") from None
     write_html(report, report_path.parent / "report.html")
     if not quiet:
+        from prep.report.summary import summary_table
+
         print(summary_table(report))
     return EXIT_OK if report["totals"]["failed"] == 0 else EXIT_PART_FAILED
 
 
 def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False) -> int:
-    from .batch import run_batch
+    from prep.jobs.batch import run_batch
 
     bar = None
     running: list[str] = []
@@ -233,65 +235,10 @@ def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False
     if bar is not None:
         bar.close()
     if not quiet:
+        from prep.report.summary import summary_table
+
         print(summary_table(report))
     return EXIT_OK if report["totals"]["failed"] == 0 else EXIT_PART_FAILED
-
-
-def summary_table(report: dict) -> str:
-    rows = [("file", "status", "triangles", "max dev mm", "p99 mm", "open edges", "open mm",
-             "seconds")]
-    for p in report["parts"]:
-        ok = p["status"] == "ok"
-        rows.append((
-            Path(p["source"]).name,
-            (p.get("guarantee", "ok") + (" (cached)" if p.get("cached") else "")) if ok else "FAILED",
-            f"{p['triangles']:,}" if ok else "-",
-            f"{p['max_deviation_mm']:.4f}" if ok else "-",
-            f"{p['p99_deviation_mm']:.4f}" if ok else "-",
-            str(p["open_edges"]) if ok else "-",
-            f"{p['open_edge_length_mm']:.1f}" if ok else "-",
-            f"{p['seconds']:.1f}" if p.get("seconds") is not None else "-",
-        ))
-    t = report["totals"]
-    cached = f", {t['cached']} cached" if t.get("cached") else ""
-    rows.append(("total", f"{t['ok']} ok, {t['failed']} failed{cached}", f"{t['triangles']:,}", "", "", "", "",
-                 f"{t['seconds']:.1f}"))
-    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
-    lines = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
-             for r in rows]
-    lines.insert(1, "-" * len(lines[0]))
-    lines.insert(len(lines) - 1, "-" * len(lines[0]))
-    return "\n".join(lines + _notes(report))
-
-
-def _notes(report: dict) -> list[str]:
-    """One line per thing the table cannot show: a bound that stopped sewing, an atlas
-    that fell back to surface UVs, a mesher message (refinement stopped, faces unmeshed,
-    a mesh over an untrimmed region)."""
-    out = []
-    skipped = set()
-    for p in report["parts"]:
-        if p["status"] != "ok":
-            continue
-        name = Path(p["source"]).name
-        v = p.get("validation") or {}
-        if v.get("skipped"):
-            skipped.add(v["skipped"])
-        elif v.get("errors") or v.get("warnings"):
-            out.append(f"note: {name}: glTF-Validator: {v['errors']} errors, {v['warnings']} warnings "
-                       f"({', '.join(v['codes'])})")
-        if p.get("preview_error"):
-            out.append(f"note: {name}: no preview: {p['preview_error']}")
-        for m in p["meshes"]:
-            who = f"{name} / {m['name']}" if len(p["meshes"]) > 1 else name
-            if m["healing"]["sew_bound_hit"]:
-                out.append(f"note: {who}: not sewn: {m['healing']['sew_skipped']}")
-            if m["uv"]["fallback"]:
-                out.append(f"note: {who}: surface UVs instead of an atlas: {m['uv']['fallback_reason']}")
-            if m["message"]:
-                out.append(f"note: {who}: {m['message']}")
-    out.extend(f"note: not validated: {why}" for why in sorted(skipped))
-    return out
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 // Reference MikkTSpace tangents for tests/test_tangents.py, from the npm package
 // `mikktspace` (WebAssembly build of gltf-rs/mikktspace), pinned in
-// prep/validator/package.json and installed into <repo>/.tools.
+// prep/gltf/validator/package.json and installed into <repo>/.tools.
 //
 // Usage: node tests/mikk.mjs IN OUT
 //   IN:  little-endian uint32 k (corners, 3 per triangle, unindexed), then float32

@@ -18,8 +18,8 @@ from OCP.gp import gp_Pnt, gp_Trsf, gp_Vec
 from OCP.TColgp import TColgp_Array2OfPnt
 from OCP.TopoDS import TopoDS, TopoDS_Compound
 
-from prep.cad import CadPrototype
-from prep.heal import face_map
+from prep.kernel.read import CadPrototype
+from prep.kernel.sew import face_map
 
 SIZE = 90.0  # mm, side of the quilts
 

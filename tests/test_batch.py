@@ -1,4 +1,4 @@
-"""End-to-end tests of `prep batch` (prep.cli.main -> prep.batch.run_batch -> GLB + report).
+"""End-to-end tests of `prep batch` (prep.cli.main -> prep.jobs.batch.run_batch -> GLB + report).
 
 In:  the committed sample_cad/ files (and broken files made in tmp_path), converted by the
      real pipeline (OCCT, worker processes) through `prep.cli.main` in-process, or through
@@ -30,8 +30,9 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # lets `pytest tests/test_batch.py` run from anywhere
     sys.path.insert(0, str(REPO))
 
-from prep import __version__, validate  # noqa: E402
-from prep.batch import REPORT_SCHEMA  # noqa: E402
+from prep import __version__
+from prep.gltf import validate  # noqa: E402
+from prep.jobs.batch import REPORT_SCHEMA  # noqa: E402
 from prep.cli import main  # noqa: E402
 from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, PrepError  # noqa: E402
 
@@ -298,7 +299,7 @@ def test_wheels_colours(wheels):
     mesh_of = {doc["meshes"][n["mesh"]]["name"]: n["mesh"] for n in doc["nodes"] if "mesh" in n}
     # The default material rules make the rim brushed aluminium, which has its own colour
     # (aluminium's reflectance); paint and the plain tyre keep the CAD colour.
-    from prep.materials import PRESETS
+    from prep.materials.presets import PRESETS
 
     for name, want in (("rim", PRESETS["brushed_aluminium"].color), ("body", RED), ("tyre", TYRE_BLACK)):
         colors = mesh_colors(doc, mesh_of[name])
@@ -631,7 +632,7 @@ def test_sewing_face_bound_is_reported(tmp_path):
     assert p["sew_bound_hit"] and "max_faces" in p["sew_bound_hit"][0], p["sew_bound_hit"]
     assert h["brep_free_length_mm"] == h["brep_free_length_before_mm"]
     # The summary under the table says so too, one line.
-    from prep.cli import summary_table
+    from prep.report.summary import summary_table
 
     notes = [ln for ln in summary_table(_report(out)).splitlines() if ln.startswith("note:")]
     assert notes == ["note: patches.igs: not sewn: face count over max_faces (9 > 3)"], notes

@@ -1,4 +1,4 @@
-"""Tests for prep.cad: reading STEP / IGES into a `CadModel`, bad input, names, units.
+"""Tests for prep.kernel.read: reading STEP / IGES into a `CadModel`, bad input, names, units.
 
 In:  the committed files in sample_cad/ and bad files made from them in tmp_path (empty,
      truncated, mislabelled, gzip-compressed, not CAD at all), read through real OCCT.
@@ -32,7 +32,8 @@ from OCP.gp import gp_Pnt  # noqa: E402
 from OCP.IFSelect import IFSelect_ReturnStatus  # noqa: E402
 from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer  # noqa: E402
 
-from prep.cad import decode_name, find_cad_files, read_cad, sniff_format  # noqa: E402
+from prep.kernel.formats import find_cad_files, sniff_format  # noqa: E402
+from prep.kernel.read import decode_name, read_cad  # noqa: E402
 from prep.errors import CadReadError, PrepError  # noqa: E402
 
 SAMPLES = REPO / "sample_cad"

@@ -1,4 +1,4 @@
-"""Tests for prep.config: YAML and command-line settings, validated before any work.
+"""Tests for prep.config.settings: YAML and command-line settings, validated before any work.
 
 In:  real YAML files written into tmp_path (and the shipped configs/*.yaml).
 Out: Settings / Job objects, or ConfigError messages checked piece by piece: the file, the
@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # lets `pytest tests/test_config.py` run from anywhere
     sys.path.insert(0, str(REPO))
 
-from prep.config import (MESH_ALGOS, Job, Override, Settings, apply_cli,  # noqa: E402
+from prep.config.settings import (MESH_ALGOS, Job, Override, Settings, apply_cli,  # noqa: E402
                          expand_inputs, load_job, load_settings)
 from prep.errors import ConfigError, TessellationError  # noqa: E402
 
@@ -504,7 +504,7 @@ def test_mesh_settings_resolve_relative_tolerance():
 
 def test_mesh_algos_are_the_tessellators():
     pytest.importorskip("OCP")
-    from prep import tessellate
+    from prep.kernel import tessellate
     assert set(MESH_ALGOS) == set(tessellate._ALGOS)
 
 
@@ -513,7 +513,7 @@ def test_mesh_algos_are_the_tessellators():
 def test_key_is_stable_across_processes():
     s = Settings(chord_tolerance_mm=None, chord_tolerance_rel=0.001, material="metallic_paint",
                  overrides=(Override("rim*", (("chord_tolerance_mm", 0.05),)),))
-    code = ("from prep.config import Settings, Override; print(Settings(chord_tolerance_mm=None, "
+    code = ("from prep.config.settings import Settings, Override; print(Settings(chord_tolerance_mm=None, "
             "chord_tolerance_rel=0.001, material='metallic_paint', "
             "overrides=(Override('rim*', (('chord_tolerance_mm', 0.05),)),)).key())")
     keys = set()

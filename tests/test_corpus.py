@@ -1,4 +1,4 @@
-"""The whole public corpus through `prep.batch.run_batch`: nothing crashes, every output is
+"""The whole public corpus through `prep.jobs.batch.run_batch`: nothing crashes, every output is
 valid glTF, the deviation guarantee holds or the report says why not.
 
 In:  every STEP/IGES file under ../shared/cad_corpus (40 files, ~39 MiB; see its
@@ -51,10 +51,10 @@ if not CORPUS.is_dir():
     pytest.skip("../shared/cad_corpus not found: corpus tests need the shared data beside the "
                 "checkout", allow_module_level=True)
 
-from prep import validate  # noqa: E402
-from prep.batch import run_batch  # noqa: E402
-from prep.cad import CAD_SUFFIXES, find_cad_files  # noqa: E402
-from prep.config import Settings  # noqa: E402
+from prep.gltf import validate  # noqa: E402
+from prep.jobs.batch import run_batch  # noqa: E402
+from prep.kernel.formats import CAD_SUFFIXES, find_cad_files  # noqa: E402
+from prep.config.settings import Settings  # noqa: E402
 from prep.errors import PrepError  # noqa: E402
 
 # The finest tolerance that keeps this module under ~10 minutes on 2 cores (table above).

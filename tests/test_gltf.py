@@ -1,4 +1,4 @@
-"""Tests for prep.gltf (GLB writer) and prep.validate (Khronos validator harness).
+"""Tests for prep.gltf.write (GLB writer) and prep.gltf.validate (Khronos validator harness).
 
 In:  small synthetic Scenes built by hand with numpy (mm, linear RGBA).
 Out: real .glb files in tmp_path, checked by the real Khronos glTF-Validator (node) and by
@@ -25,10 +25,11 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # lets `pytest tests/test_gltf.py` run from anywhere
     sys.path.insert(0, str(REPO))
 
-from prep import __version__, validate  # noqa: E402
+from prep import __version__
+from prep.gltf import validate  # noqa: E402
 from prep.errors import PrepError  # noqa: E402
-from prep.gltf import write_glb  # noqa: E402
-from prep.part import Node, Part, Scene  # noqa: E402
+from prep.gltf.write import write_glb  # noqa: E402
+from prep.mesh.part import Node, Part, Scene  # noqa: E402
 
 GREY = (0.8, 0.8, 0.8, 1.0)
 RED = (1.0, 0.0, 0.0, 1.0)
@@ -612,7 +613,7 @@ def test_invalid_scene_leaves_existing_file_alone(tmp_path):
 
 @pytest.mark.parametrize("where", ["fsync", "replace", "interrupt"])
 def test_failure_while_writing_removes_the_temp_file(tmp_path, monkeypatch, where):
-    import prep.gltf
+    import prep.gltf.write
 
     path = tmp_path / "x.glb"
     path.write_bytes(b"previous")
@@ -624,7 +625,7 @@ def test_failure_while_writing_removes_the_temp_file(tmp_path, monkeypatch, wher
             raise KeyboardInterrupt
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(prep.gltf.os, "replace" if where == "replace" else "fsync", fail)
+    monkeypatch.setattr(prep.gltf.write.os, "replace" if where == "replace" else "fsync", fail)
     expected = KeyboardInterrupt if where == "interrupt" else PrepError
     with pytest.raises(expected) as info:
         write_glb(single(tetra_part()), path)

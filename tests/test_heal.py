@@ -1,12 +1,12 @@
-"""B-rep sewing (`prep.heal`) against real OCCT geometry: no mocks, every assertion on a
+"""B-rep sewing (`prep.kernel.sew`) against real OCCT geometry: no mocks, every assertion on a
 measured quantity.
 
 The unsewn cases are built here: a 3x3 quilt of separate B-spline patches (each patch its
 own surface, fitted to the same height field over its own cell, so neighbouring edges
 only nearly coincide and are discretised differently), optionally pulled apart by a gap;
 a box whose 6 faces are separate faces, each moved 0.02 mm outward, so all 12 edges are
-gaps. Each case is sewn, meshed with prep's tessellation, healed with `prep.weld.heal_mesh`
-and measured with `prep.weld.edge_stats`.
+gaps. Each case is sewn, meshed with prep's tessellation, healed with `prep.mesh.heal.heal_mesh`
+and measured with `prep.mesh.edges.edge_stats`.
 
 Run with -s to see the measured numbers.
 """
@@ -24,12 +24,13 @@ from OCP.BRepGProp import BRepGProp
 from OCP.GProp import GProp_GProps
 from quilts import SIZE, compound, gap_box, prototype, quilt
 
-from prep.cad import CadPrototype
-from prep.heal import (REASON_NO_FREE_EDGES, default_sewing_tolerance, free_boundary,
+from prep.kernel.read import CadPrototype
+from prep.kernel.sew import (REASON_NO_FREE_EDGES, default_sewing_tolerance, free_boundary,
                        free_edge_points, prototype_with_shape, sew)
-from prep.part import Part
-from prep.tessellate import MeshSettings, mesh_prototype, shape_diagonal
-from prep.weld import edge_stats, heal_mesh
+from prep.mesh.part import Part
+from prep.kernel.tessellate import MeshSettings, mesh_prototype, shape_diagonal
+from prep.mesh.edges import edge_stats
+from prep.mesh.heal import heal_mesh
 
 CHORD = 0.05         # mm, chord tolerance the cases are meshed at
 
@@ -246,9 +247,9 @@ def test_a_crashing_sewing_child_is_reported_not_fatal(monkeypatch):
     # a real segfault cannot be provoked on demand). The caller gets the shape back unsewn.
     import os
 
-    import prep.heal
+    import prep.kernel.sew
 
-    monkeypatch.setattr(prep.heal, "_sew_and_fix", lambda *args: os._exit(3))
+    monkeypatch.setattr(prep.kernel.sew, "_sew_and_fix", lambda *args: os._exit(3))
     shape = quilt()
     sr = sew(shape, tolerance_mm=0.03, max_seconds=30.0)
     assert sr.skipped_reason == "sewing failed: sewing process died (exit code 3)"

@@ -1,4 +1,4 @@
-"""Levels of detail (`prep.lod`, MSFT_lod in `prep.gltf`): measured on real conversions.
+"""Levels of detail (`prep.mesh.lod`, MSFT_lod in `prep.gltf.write`): measured on real conversions.
 
 Measured: triangles per level against the target, the Hausdorff distance the report gives
 against an independent one-sided check (trimesh closest points), open boundaries before and
@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prep.batch import convert_file
-from prep.config import Settings
-from prep.lod import build_lods
-from prep.weld import edge_stats
+from prep.pipeline import convert_file
+from prep.config.settings import Settings
+from prep.mesh.lod import build_lods
+from prep.mesh.edges import edge_stats
 from tests.test_batch import assert_valid, read_glb, validator  # noqa: F401 (fixture)
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
@@ -52,13 +52,13 @@ def test_levels_reach_their_targets_and_errors_grow(converted):
 def test_open_boundaries_and_vertices_are_kept(tmp_path):
     """The panel is an open shell: every level keeps its outer boundary, edge for edge,
     and its vertices are the full mesh's (only indices change)."""
-    from prep.batch import _face_presets, _mesh_prototype, _sew_prototype
-    from prep.cad import read_cad
+    from prep.pipeline import face_presets, mesh_and_heal, sew_prototype
+    from prep.kernel.read import read_cad
 
     model = read_cad(SAMPLES / "body_panel.step")
     s = Settings(chord_tolerance_mm=0.5)
-    info = _sew_prototype(model.prototypes[0], s, model.max_edge_tolerance_mm)
-    part, _ = _mesh_prototype(info, s, _face_presets(info["proto"], ("body_panel",), s))
+    info = sew_prototype(model.prototypes[0], s, model.max_edge_tolerance_mm)
+    part, _ = mesh_and_heal(info, s, face_presets(info["proto"], ("body_panel",), s))
     full = edge_stats(part.positions, part.triangles, 1e-6)
     assert full.open_edges > 0
     for level, lv in build_lods(part, RATIOS):

@@ -16,12 +16,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from prep import materials, textures
-from prep.batch import convert_file
+from prep.materials import presets as materials
+from prep.materials import textures
+from prep.pipeline import convert_file
 from prep.cli import main
-from prep.config import Settings, load_job, load_settings
+from prep.config.settings import Settings, load_job, load_settings
 from prep.errors import ConfigError
-from prep.materials import DEFAULT_RULES, PRESETS, Rule, assign, parse_color
+from prep.materials.presets import DEFAULT_RULES, PRESETS, Rule, assign, parse_color
 from tests.test_batch import assert_valid, read_glb, validator  # noqa: F401 (fixture)
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
@@ -375,7 +376,7 @@ def _write_layered_step(path: Path) -> None:
 
 
 def test_layers_pick_materials(tmp_path, validator):
-    from prep.cad import read_cad
+    from prep.kernel.read import read_cad
 
     src = tmp_path / "cover.step"
     _write_layered_step(src)

@@ -28,7 +28,7 @@ from prep.render.environment import constant, face_directions, studio
 from prep.render.lights import Light
 from prep.render.renderer import Renderer, create_context
 from prep.render.scene import Material, build_scene, load_gltf
-from prep.textures import encode_png, flake_normals, ndf_gaussian, normals_to_rgb8, orange_peel_normals, paint_lut
+from prep.materials.textures import encode_png, flake_normals, ndf_gaussian, normals_to_rgb8, orange_peel_normals, paint_lut
 
 TOL = 2.0 / 255.0
 
@@ -457,7 +457,7 @@ def test_preview_bad_size(tmp_path, capsys):
 
 def test_preview_of_prep_batch_output(tmp_path):
     """End to end on prep's own output for the sample rim: whatever material path the GLB
-    takes (PREP_materials_shading once prep.gltf writes it, else the core fallback), it renders."""
+    takes (PREP_materials_shading once prep.gltf.write writes it, else the core fallback), it renders."""
     root = Path(__file__).resolve().parents[1]
     res = subprocess.run([sys.executable, "-m", "prep.cli", "batch", str(root / "sample_cad" / "rim.step"), "-o",
                           str(tmp_path), "--material", "brushed_aluminium", "-q"], cwd=root, capture_output=True,

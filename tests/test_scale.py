@@ -213,7 +213,7 @@ def test_html_report_and_prep_report(tmp_path, capsys):
     ("preview_width: 0\n", 1, "preview_width: 0 is out of range [16, inf)"),
 ])
 def test_run_settings_are_checked(tmp_path, body, line, message):
-    from prep.config import load_settings
+    from prep.config.settings import load_settings
     from prep.errors import ConfigError
 
     p = tmp_path / "s.yaml"
@@ -226,7 +226,7 @@ def test_run_settings_are_checked(tmp_path, body, line, message):
 def test_previews_in_the_report(tmp_path):
     """preview_images: a picture per output, drawn by prep's renderer (llvmpipe here), not
     blank, embedded in report.html; a cached rerun keeps it."""
-    from prep.textures import decode_png
+    from prep.materials.textures import decode_png
 
     src = _inputs(tmp_path, ("rim.step",))
     cfg = tmp_path / "p.yaml"

@@ -1,10 +1,10 @@
-"""Tangent frames (`prep.tangents`) on real OCCT meshes, against the exact geometry and the
+"""Tangent frames (`prep.mesh.tangents`) on real OCCT meshes, against the exact geometry and the
 reference MikkTSpace: no mocks, every assertion on a measured quantity.
 
 Parts are built with cadquery, written to STEP in a temporary folder and read back with
-`prep.cad.read_cad`, then meshed with `prep.tessellate.mesh_prototype`; the rim comes from
+`prep.kernel.read.read_cad`, then meshed with `prep.kernel.tessellate.mesh_prototype`; the rim comes from
 sample_cad/. The reference is the npm package `mikktspace` (WebAssembly build of
-gltf-rs/mikktspace, pinned in prep/validator/package.json, installed into .tools by the
+gltf-rs/mikktspace, pinned in prep/gltf/validator/package.json, installed into .tools by the
 Makefile), run through Node by tests/mikk.mjs on unindexed per-corner arrays.
 
 Texture coordinates are the surface parameters: mesh_prototype's output is not welded
@@ -26,11 +26,12 @@ import cadquery as cq
 import numpy as np
 import pytest
 
-from prep.cad import CadPrototype, read_cad
-from prep.part import Part
-from prep.tangents import (TangentSplit, axis_tangents, frame_errors, surface_tangents,
+from prep.kernel.read import CadPrototype, read_cad
+from prep.mesh.part import Part
+from prep.kernel.surface import FaceSurfaces  # noqa: E402
+from prep.mesh.tangents import (TangentSplit, axis_tangents, frame_errors, surface_tangents,
                            uv_tangents, with_tangents)
-from prep.tessellate import MeshSettings, mesh_prototype
+from prep.kernel.tessellate import MeshSettings, mesh_prototype
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLES = REPO / "sample_cad"
@@ -142,7 +143,7 @@ def test_torus_surface_tangent_follows_analytic_d_ds(meshed):
     """x = (R + r cos t) cos s, y = (R + r cos t) sin s, z = r sin t: d/ds is along
     (-sin s, cos s, 0). OCCT's torus has u = s, so surface_tangents("u") must match it."""
     part, faces = meshed("torus")
-    t = surface_tangents(part, faces, "u")
+    t = surface_tangents(part, FaceSurfaces(faces), "u")
     s = np.arctan2(part.positions[:, 1], part.positions[:, 0])
     analytic = np.column_stack([-np.sin(s), np.cos(s), np.zeros_like(s)])
     ang = angles_deg(t[:, :3], analytic)
@@ -150,9 +151,9 @@ def test_torus_surface_tangent_follows_analytic_d_ds(meshed):
           f"median {np.median(ang):.2e} deg")
     assert ang.max() <= 1.0
     assert_frames(part.normals, t, "torus surface_u")
-    assert np.array_equal(with_tangents(part, "surface_u", faces).tangent, t)
+    assert np.array_equal(with_tangents(part, "surface_u", FaceSurfaces(faces)).tangent, t)
     # v runs around the tube: d/dt is along (-sin t cos s, -sin t sin s, cos t).
-    tv = surface_tangents(part, faces, "v")
+    tv = surface_tangents(part, FaceSurfaces(faces), "v")
     p = part.positions
     rho = np.hypot(p[:, 0], p[:, 1])
     tt = np.arctan2(p[:, 2], rho - 20.0)
@@ -171,7 +172,7 @@ def test_acceptance_maxima(meshed, name):
     assert split.n_added == 0, "surface UVs are consistent per face: nothing to split"
     assert_frames(split.take(part.normals), tangent, f"{name} uv_tangents")
     for d in ("u", "v"):
-        assert_frames(part.normals, surface_tangents(part, faces, d), f"{name} surface_{d}")
+        assert_frames(part.normals, surface_tangents(part, FaceSurfaces(faces), d), f"{name} surface_{d}")
     for axis in ((0, 1, 0), (0, 0, 1), (1, 1, 1)):
         assert_frames(part.normals, axis_tangents(part.normals, axis), f"{name} axis {axis}")
 
@@ -187,7 +188,7 @@ def test_singular_points_are_finite_and_in_plane(meshed):
             tip = np.flatnonzero(np.abs(p[:, 2] - p[:, 2].max()) < 1e-9)
         assert len(tip) >= 1
         for d in ("u", "v"):
-            t = surface_tangents(part, faces, d)[tip]
+            t = surface_tangents(part, FaceSurfaces(faces), d)[tip]
             dots = np.abs(np.einsum("ij,ij->i", t[:, :3].astype(float), part.normals[tip]))
             print(f"\n  {name} {d}: {len(tip)} singular vertices, |T|-1 "
                   f"{np.abs(np.linalg.norm(t[:, :3], axis=1) - 1).max():.1e}, |T.N| {dots.max():.1e}")
@@ -197,7 +198,7 @@ def test_singular_points_are_finite_and_in_plane(meshed):
 
 def unmirrored_texcoord(part: Part, name: str) -> np.ndarray:
     """Surface texcoords with t flipped per face where the texture would appear mirrored
-    from outside (as prep.uv's surface mode does): glTF w = +1 everywhere."""
+    from outside (as prep.mesh.uv's surface mode does): glTF w = +1 everywhere."""
     tc = texcoord_of(part, name).astype(np.float64)
     q = tc[part.triangles]
     a, b = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
@@ -211,14 +212,14 @@ def unmirrored_texcoord(part: Part, name: str) -> np.ndarray:
 def test_surface_frames_are_right_handed_about_the_outward_normal(meshed):
     """w = +1 on FORWARD and REVERSED faces alike (the stored normal carries the
     orientation), and surface_u matches uv_tangents, w included, on unmirrored surface
-    texcoords (s along u): the frame of the texture prep.uv's surface mode makes."""
+    texcoords (s along u): the frame of the texture prep.mesh.uv's surface mode makes."""
     from OCP.TopAbs import TopAbs_REVERSED
     n_reversed = 0
     for name in ("box", "cylinder", "torus", "sphere", "cone"):
         part, faces = meshed(name)
         n_reversed += sum(f.Orientation() == TopAbs_REVERSED for f in faces)
-        su = surface_tangents(part, faces, "u")
-        assert np.all(su[:, 3] == 1) and np.all(surface_tangents(part, faces, "v")[:, 3] == 1)
+        su = surface_tangents(part, FaceSurfaces(faces), "u")
+        assert np.all(su[:, 3] == 1) and np.all(surface_tangents(part, FaceSurfaces(faces), "v")[:, 3] == 1)
         tu, split = uv_tangents(part.positions, part.normals, unmirrored_texcoord(part, name),
                                 part.triangles)
         assert split.n_added == 0

@@ -2,7 +2,7 @@
 measured quantity.
 
 Parts are built with cadquery, written to STEP in tmp_path and read back with
-`prep.cad.read_cad`, so the whole reading path (STEP writer, XCAF reader, face order) is
+`prep.kernel.read.read_cad`, so the whole reading path (STEP writer, XCAF reader, face order) is
 exercised; the committed samples in sample_cad/ are read the same way. The deviation that
 `mesh_prototype` reports is re-measured here independently: triangle centroids are
 projected onto the exact surfaces with OCCT's global projection (GeomAPI_ProjectPointOnSurf),
@@ -29,11 +29,11 @@ from OCP.GProp import GProp_GProps
 from OCP.gp import gp_Pnt
 from scipy.spatial import cKDTree
 
-from prep.cad import CadPrototype, read_cad
+from prep.kernel.read import CadPrototype, read_cad
 from prep.errors import TessellationError
-from prep.part import Part
-from prep.tessellate import MeshReport, MeshSettings, mesh_prototype
-from prep.weld import edge_stats
+from prep.mesh.part import Part
+from prep.kernel.tessellate import MeshReport, MeshSettings, mesh_prototype
+from prep.mesh.edges import edge_stats
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 N_CHECK = 300          # centroids re-measured independently per part
@@ -492,7 +492,7 @@ def test_area_check_flags_a_mesh_over_a_hole():
     40 x 40 mm plate face with a 30 mm hole, given the mesh of the same plate without the
     hole (what OCCT writes when it ignores an inner wire), is flagged with both areas; its
     own mesh, and a curved face's own mesh at a coarse tolerance, are not."""
-    from prep import tessellate as ts
+    from prep.kernel import tessellate as ts
 
     holed = cq.Workplane().rect(40, 40).circle(15).extrude(2).faces(">Z").val().wrapped
     plain = cq.Workplane().rect(40, 40).extrude(2).faces(">Z").val().wrapped

@@ -1,4 +1,4 @@
-"""Texture coordinates (prep.uv) on real OCCT meshes of cadquery shapes and the sample rim,
+"""Texture coordinates (prep.mesh.uv) on real OCCT meshes of cadquery shapes and the sample rim,
 with real xatlas: density (mm of surface per texcoord unit), orientation, overlap of
 atlas charts, vertex splitting of welded input, the xatlas time bound, degenerate input.
 
@@ -18,12 +18,13 @@ import pytest
 from OCP.BRepAdaptor import BRepAdaptor_Surface
 from quilts import prototype
 
-from prep.cad import CadPrototype, read_cad
-from prep.part import Part
-from prep.tessellate import MeshSettings, mesh_prototype
-from prep.uv import (UVSettings, _run_xatlas, _xatlas_options, atlas_texcoords, surface_texcoords,
+from prep.kernel.read import CadPrototype, read_cad
+from prep.mesh.part import Part
+from prep.kernel.tessellate import MeshSettings, mesh_prototype
+from prep.kernel.surface import FaceSurfaces  # noqa: E402
+from prep.mesh.uv import (UVSettings, _run_xatlas, _xatlas_options, atlas_texcoords, surface_texcoords,
                      texcoord_areas, texcoords)
-from prep.weld import heal_mesh
+from prep.mesh.heal import heal_mesh
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 MM = 10.0  # mm per repeat in most tests: several repeats across each test part
@@ -150,13 +151,13 @@ def rim():
 @pytest.fixture(scope="module")
 def rim_atlas(rim):
     proto, part = rim
-    return atlas_texcoords(part, UVSettings(mm_per_repeat=MM), faces=proto.faces)
+    return atlas_texcoords(part, UVSettings(mm_per_repeat=MM), surfaces=FaceSurfaces(proto.faces))
 
 
 @pytest.fixture(scope="module")
 def filleted_atlas(filleted):
     proto, part = filleted
-    return atlas_texcoords(part, UVSettings(mm_per_repeat=MM), faces=proto.faces)
+    return atlas_texcoords(part, UVSettings(mm_per_repeat=MM), surfaces=FaceSurfaces(proto.faces))
 
 
 # --------------------------------------------------------------------------- surface mode
@@ -165,7 +166,7 @@ def filleted_atlas(filleted):
 def test_surface_density_cylinder(cylinder, welded):
     proto, part = cylinder
     part = healed(part) if welded else part
-    out, rep = surface_texcoords(part, proto.faces, UVSettings(mode="surface", mm_per_repeat=MM))
+    out, rep = surface_texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=MM))
     r = edge_ratios(out, MM)
     assert abs(np.median(r) - 1) < 0.02
     assert np.percentile(np.maximum(r, 1 / r), 99) < 1.10
@@ -178,7 +179,7 @@ def test_surface_density_cylinder(cylinder, welded):
 
 def test_surface_density_exact_on_planes(box):
     proto, part = box
-    out, rep = surface_texcoords(healed(part), proto.faces, UVSettings(mode="surface", mm_per_repeat=MM))
+    out, rep = surface_texcoords(healed(part), FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=MM))
     r = edge_ratios(out, MM)
     assert np.abs(r - 1).max() < 1e-6
     assert (texcoord_areas(out.texcoord, out.triangles) > 0).all()
@@ -192,7 +193,7 @@ def test_surface_welded_input_is_split_per_face(filleted):
     """A weld without keep_uv_seams shares vertices across the fillets' tangent edges; the
     output gives each face its own vertices, with (u, v) valid on that face's surface."""
     proto, part = filleted
-    out, rep = surface_texcoords(part, proto.faces, UVSettings(mode="surface", mm_per_repeat=MM))
+    out, rep = surface_texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=MM))
     assert rep.vertices_after > rep.vertices_before == len(part.positions)
     assert rep.projected_vertices > 0
     assert out.triangles.min() >= 0 and out.triangles.max() < len(out.positions)
@@ -220,13 +221,13 @@ def test_surface_welded_seam_equals_unwelded(cylinder):
     assert len(welded.positions) < len(part.positions)  # the seam was welded
     assert same_corners(part, welded)
     s = UVSettings(mode="surface", mm_per_repeat=MM)
-    a, ra = surface_texcoords(part, proto.faces, s)
-    b, rb = surface_texcoords(welded, proto.faces, s)
+    a, ra = surface_texcoords(part, FaceSurfaces(proto.faces), s)
+    b, rb = surface_texcoords(welded, FaceSurfaces(proto.faces), s)
     assert rb.vertices_after > rb.vertices_before
     assert rb.vertices_after == ra.vertices_after == len(part.positions)
     assert np.allclose(a.texcoord[a.triangles], b.texcoord[b.triangles], atol=1e-6)
     # keep_uv_seams leaves nothing to split.
-    kept, rk = surface_texcoords(healed(part, keep_uv_seams=True), proto.faces, s)
+    kept, rk = surface_texcoords(healed(part, keep_uv_seams=True), FaceSurfaces(proto.faces), s)
     assert rk.vertices_after == rk.vertices_before
 
 
@@ -234,7 +235,7 @@ def test_surface_sphere_poles_keep_orientation():
     """At a pole OCCT's (u, v) of the pole node belongs to another triangle; without the
     pole handling two triangles came out mirrored (measured)."""
     proto, part = meshed(cq.Workplane().sphere(10))
-    out, rep = surface_texcoords(healed(part), proto.faces, UVSettings(mode="surface", mm_per_repeat=MM))
+    out, rep = surface_texcoords(healed(part), FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=MM))
     assert (texcoord_areas(out.texcoord, out.triangles)[areas3(out) > 1e-12] > 0).all()
     assert rep.mirrored_triangles == 0
     assert abs(np.median(edge_ratios(out, MM)) - 1) < 0.05  # a constant metric on a sphere
@@ -242,7 +243,7 @@ def test_surface_sphere_poles_keep_orientation():
 
 def test_surface_rim(rim):
     proto, part = rim
-    out, rep = surface_texcoords(part, proto.faces, UVSettings(mode="surface", mm_per_repeat=MM))
+    out, rep = surface_texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=MM))
     r = edge_ratios(out, MM)
     assert abs(np.median(r) - 1) < 0.01
     assert rep.stretch_p99 < 1.2 and rep.planar_faces == 0
@@ -293,7 +294,7 @@ def test_atlas_density_uniform_across_part_sizes():
     res = {}
     for size in (10.0, 1000.0):
         proto, part = meshed(cq.Workplane().box(size, size, size))
-        out, rep = atlas_texcoords(part, s, faces=proto.faces)
+        out, rep = atlas_texcoords(part, s, surfaces=FaceSurfaces(proto.faces))
         assert rep.mode_used == "atlas", rep.fallback_reason
         assert np.isfinite(out.texcoord).all() and overlapping_pairs(out.texcoord, out.triangles) == 0
         res[size] = (np.median(edge_ratios(out, 100.0)), out.texcoord.max(axis=0) - out.texcoord.min(axis=0),
@@ -317,12 +318,12 @@ def test_atlas_time_bound_falls_back_to_surface(rim, rim_atlas, fraction):
         if limit < 0.5:
             pytest.skip(f"xatlas too fast here ({rim_atlas[1].xatlas_seconds:.2f} s) to stop it mid-run")
     s = UVSettings(mm_per_repeat=MM, max_seconds=limit)
-    out, rep = texcoords(part, proto.faces, s)
+    out, rep = texcoords(part, FaceSurfaces(proto.faces), s)
     assert rep.fallback and rep.mode_used == "surface"
     assert rep.fallback_reason == f"xatlas time limit ({limit:g} s)"
     assert rep.xatlas_seconds is None
     assert not multiprocessing.active_children()  # killed and reaped
-    ref, ref_rep = surface_texcoords(part, proto.faces, s)
+    ref, ref_rep = surface_texcoords(part, FaceSurfaces(proto.faces), s)
     # Killed at the bound, not waited for: the atlas step (all but the surface mode's
     # time) took the bound, well under what xatlas needs here (margins for a shared
     # machine: the timing is the wall clock's).
@@ -354,7 +355,7 @@ def test_empty_part(box, mode):
     empty = dataclasses.replace(part, positions=np.zeros((0, 3)), normals=np.zeros((0, 3), np.float32),
                                 surface_uv=np.zeros((0, 2)), vertex_face=np.zeros(0, np.int32),
                                 triangles=np.zeros((0, 3), np.int64), triangle_face=np.zeros(0, np.int32))
-    out, rep = texcoords(empty, proto.faces, UVSettings(mode=mode))
+    out, rep = texcoords(empty, FaceSurfaces(proto.faces), UVSettings(mode=mode))
     assert out.texcoord.shape == (0, 2) and len(out.positions) == 0
     assert rep.vertices_before == rep.vertices_after == 0 and not rep.fallback and rep.charts == 0
 
@@ -363,7 +364,7 @@ def test_empty_part(box, mode):
 def test_one_triangle(box, mode):
     proto, part = box
     one = sub_part(part, [0])
-    out, rep = texcoords(one, proto.faces, UVSettings(mode=mode, mm_per_repeat=MM))
+    out, rep = texcoords(one, FaceSurfaces(proto.faces), UVSettings(mode=mode, mm_per_repeat=MM))
     assert rep.mode_used == mode and not rep.fallback, rep.fallback_reason
     assert out.texcoord.shape == (3, 2) and np.isfinite(out.texcoord).all()
     assert np.abs(edge_ratios(out, MM) - 1).max() < (1e-6 if mode == "surface" else 0.01)
@@ -389,7 +390,7 @@ def test_zero_area_and_needle_triangles(box, mode):
                    [[a, n, c], [a, n + 1, b], [a, a, b]])
     areas = areas3(deg)
     assert areas[-3] > 0 and areas[-2] < 1e-12 and areas[-1] == 0
-    out, rep = texcoords(deg, proto.faces, UVSettings(mode=mode, mm_per_repeat=MM))
+    out, rep = texcoords(deg, FaceSurfaces(proto.faces), UVSettings(mode=mode, mm_per_repeat=MM))
     assert rep.mode_used == mode and not rep.fallback, rep.fallback_reason
     assert np.isfinite(out.texcoord).all()
     assert same_corners(deg, out)
@@ -410,7 +411,7 @@ def test_all_degenerate_atlas_falls_back(box):
     p = one.positions.copy()
     p[2] = 0.5 * (p[0] + p[1])  # collinear: zero area
     flat = dataclasses.replace(one, positions=p)
-    out, rep = atlas_texcoords(flat, UVSettings(mm_per_repeat=MM), faces=proto.faces)
+    out, rep = atlas_texcoords(flat, UVSettings(mm_per_repeat=MM), surfaces=FaceSurfaces(proto.faces))
     assert rep.fallback and rep.mode_used == "surface" and "no charts" in rep.fallback_reason
     assert np.isfinite(out.texcoord).all()
 

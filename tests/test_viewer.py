@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parent.parent
 if str(REPO) not in sys.path:  # lets `pytest tests/test_viewer.py` run from anywhere
     sys.path.insert(0, str(REPO))
 
-from prep import validate  # noqa: E402
+from prep.gltf import validate  # noqa: E402
 from prep.errors import PrepError  # noqa: E402
 
 SCRIPT = REPO / "tests" / "viewer" / "three_render.mjs"
@@ -63,7 +63,7 @@ def viewer():
                     "(apt-get install chromium; make test installs it)")
     wanted = [TOOLS / "node_modules" / p / "package.json" for p in ("three", "playwright-core")]
     if not all(p.is_file() for p in wanted):
-        # Same pinned install as the validator's (prep/validator/package.json lists both).
+        # Same pinned install as the validator's (prep/gltf/validator/package.json lists both).
         try:
             validate.install_validator()
         except PrepError as e:

@@ -1,4 +1,4 @@
-"""Mesh-level healing (`prep.weld`: remove_degenerate, zip_cracks, weld, heal_mesh) on real
+"""Mesh-level healing (`prep.mesh.heal`: remove_degenerate, zip_cracks, weld, heal_mesh) on real
 OCCT meshes of cadquery shapes built here, plus a few hand-made triangle sets where the
 case needs exact coordinates. Every assertion is on a measured quantity: open and
 non-manifold edges and their length, normals per welded point, vertex displacement, and
@@ -25,11 +25,12 @@ from OCP.GProp import GProp_GProps
 from quilts import SIZE, compound, patch, prototype, quilt
 from scipy.spatial import cKDTree
 
-from prep.cad import CadPrototype, read_cad
-from prep.heal import default_sewing_tolerance, free_edge_points, prototype_with_shape, sew
-from prep.part import Part
-from prep.tessellate import MeshSettings, mesh_prototype, shape_diagonal
-from prep.weld import edge_stats, heal_mesh, merge_coincident, remove_degenerate, weld, zip_cracks
+from prep.kernel.read import CadPrototype, read_cad
+from prep.kernel.sew import default_sewing_tolerance, free_edge_points, prototype_with_shape, sew
+from prep.mesh.part import Part
+from prep.kernel.tessellate import MeshSettings, mesh_prototype, shape_diagonal
+from prep.mesh.edges import edge_stats, merge_coincident
+from prep.mesh.heal import heal_mesh, remove_degenerate, weld, zip_cracks
 
 SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 CHORD = 0.05         # mm, chord tolerance of the meshes

@@ -15,6 +15,6 @@ Modules: scene (glTF loading), renderer (moderngl passes), camera, lights, envir
 reference (numpy twin of the shaders), cli (`prep preview`, `prep view`), window.
 """
 
-from .api import preview_file, render_file, render_scene, turntable_paths
+from prep.render.api import preview_file, render_file, render_scene, turntable_paths
 
 __all__ = ["render_file", "render_scene", "preview_file", "turntable_paths"]

@@ -17,10 +17,10 @@ import numpy as np
 from prep.atomic import write_atomically
 from prep.errors import PrepError
 
-from . import camera as cammod
-from . import environment as envmod
-from .lights import studio_rig
-from .scene import RenderScene, load_gltf
+from prep.render import camera as cammod
+from prep.render import environment as envmod
+from prep.render.lights import studio_rig
+from prep.render.scene import RenderScene, load_gltf
 
 DEFAULT_BACKGROUND = (0.18, 0.18, 0.2, 1.0)  # sRGB-encoded, a neutral dark grey
 
@@ -35,7 +35,7 @@ def _up(up) -> np.ndarray:
 
 def _frames(scene: RenderScene, size, *, n_views: int, up, azimuth_deg, elevation_deg, env, lights,
             samples, exposure, alpha, renderer=None):
-    from .renderer import Renderer
+    from prep.render.renderer import Renderer
 
     w, h = int(size[0]), int(size[1])
     upv = _up(up)

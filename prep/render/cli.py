@@ -68,7 +68,7 @@ def _common(p, default_size) -> None:
 
 
 def run_preview(args) -> int:
-    from .api import preview_file
+    from prep.render.api import preview_file
 
     try:
         written = preview_file(args.file, args.output, args.size, turntable=args.turntable, env=args.env,
@@ -82,7 +82,7 @@ def run_preview(args) -> int:
 
 
 def run_view(args) -> int:
-    from .window import view
+    from prep.render.window import view
 
     try:
         view(args.file, args.size, up=args.up, env=args.env)

@@ -29,10 +29,10 @@ import numpy as np
 
 from prep.errors import PrepError
 
-from . import environment as envmod
-from . import lights as lightmod
-from .camera import Camera
-from .scene import Material, RenderScene
+from prep.render import environment as envmod
+from prep.render import lights as lightmod
+from prep.render.camera import Camera
+from prep.render.scene import Material, RenderScene
 
 SHADER_DIR = Path(__file__).parent
 _MODELS = ("ndf", "paint", "pbr")

@@ -341,7 +341,7 @@ class _Doc:
 
     def image(self, ti: int | None) -> np.ndarray | None:
         """Texture ti's image as float64 (h, w, c) in [0, 1], as stored (no colour decoding)."""
-        from prep.textures import decode_png
+        from prep.materials.textures import decode_png
 
         if ti is None:
             return None
@@ -404,7 +404,7 @@ def _material(doc: _Doc, i: int, m: dict) -> Material:
             ndf = doc.image(tex)[..., 0].astype(np.float32)  # linear 16-bit grey, value / 65535
             scale = float(p.get("scale", 1.0))
         else:  # no painted table: prep's Gaussian of the stated widths
-            from prep.textures import ndf_gaussian
+            from prep.materials.textures import ndf_gaussian
             t, scale = ndf_gaussian(64, float(p.get("sigmaT", 0.05)), float(p.get("sigmaB", 0.3)))
             ndf = t.astype(np.float32)
         if not scale > 0:

@@ -34,12 +34,12 @@ def _glfw():
 def view(path, size=(1280, 1024), *, up="y", env=None, samples: int = 4) -> None:
     import moderngl
 
-    from . import camera as cammod
-    from . import environment as envmod
-    from .api import _up
-    from .lights import studio_rig
-    from .renderer import Renderer
-    from .scene import load_gltf
+    from prep.render import camera as cammod
+    from prep.render import environment as envmod
+    from prep.render.api import _up
+    from prep.render.lights import studio_rig
+    from prep.render.renderer import Renderer
+    from prep.render.scene import load_gltf
 
     scene = load_gltf(path)  # fail on a bad file before opening a window
     glfw = _glfw()

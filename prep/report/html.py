@@ -1,7 +1,7 @@
 """report.html: the batch report as one page a person reads in a browser.
 
-In:  the report dict that `prep.batch.run_batch` writes as report.json (schema in
-     `prep.batch.REPORT_SCHEMA`), the output directory (for preview thumbnails in
+In:  the report dict that `prep.jobs.batch.run_batch` writes as report.json (schema in
+     `prep.jobs.batch.REPORT_SCHEMA`), the output directory (for preview thumbnails in
      OUT/previews/<output stem>.png, where the run made them) and, when it exists, the
      speed/accuracy plot of `bench/tradeoff.py`.
 Out: OUT/report.html, self-contained (thumbnails and the plot embedded as data URIs, so the
@@ -15,7 +15,7 @@ import base64
 import html
 from pathlib import Path
 
-from .atomic import write_atomically
+from prep.atomic import write_atomically
 
 # The trade-off study's plot (issue: speed/accuracy trade), shown where the checkout has it.
 TRADEOFF_PLOT = Path(__file__).resolve().parent.parent / "bench" / "results" / "tradeoff_triangles.png"

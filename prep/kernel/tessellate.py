@@ -2,7 +2,7 @@
 faces that miss it.
 
 In:  a `CadPrototype` (OCCT shape, faces in a fixed order, colours) and `MeshSettings`.
-Out: a `prep.part.Part` (triangles per B-rep face, exact-surface normals and (u, v)) and a
+Out: a `prep.mesh.part.Part` (triangles per B-rep face, exact-surface normals and (u, v)) and a
      `MeshReport` with the measured deviation against the exact surfaces.
 Units: mm for lengths, degrees for angles in settings (OCCT takes radians).
 
@@ -40,11 +40,11 @@ from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound
 from OCP.TopTools import TopTools_IndexedDataMapOfShapeListOfShape, TopTools_IndexedMapOfShape
 
-from .cad import CadPrototype
-from .errors import TessellationError
-from .part import Part
-from .subdivide import boundary_edges, split_edges, unique_edges
-from .weld import coincidence_eps, merge_coincident
+from prep.kernel.read import CadPrototype
+from prep.errors import TessellationError
+from prep.mesh.part import Part
+from prep.mesh.subdivide import boundary_edges, split_edges, unique_edges
+from prep.mesh.edges import coincidence_eps, merge_coincident
 
 log = logging.getLogger(__name__)
 
@@ -627,7 +627,7 @@ def shape_diagonal(shape) -> float:
     OCCT's geometric box can be far too loose (a 0.3 m motor part measured 137 m: surface
     bounds, not trimmed faces), and the exact one (AddOptimal) takes seconds on tori. So
     mesh coarsely and box the triangulation, tightening once more if the box shrank a lot.
-    The coarse mesh runs on one thread: callers may fork afterwards (`prep.heal.sew`), and
+    The coarse mesh runs on one thread: callers may fork afterwards (`prep.kernel.sew.sew`), and
     a fork is only safe before OCCT's thread pool exists.
     """
     diag = _box_diagonal(shape, False)

@@ -2,7 +2,7 @@
 from the exact surface's parameter directions (brush direction), or from a projected axis.
 
 In:  a part's vertex positions (n, 3) mm, unit normals (n, 3), triangles (m, 3) CCW seen
-     from outside, and either texture coordinates (n, 2) (`uv_tangents`), the B-rep faces
+     from outside, and either texture coordinates (n, 2) (`uv_tangents`), the B-rep faces' surfaces
      with each vertex's (u, v) on its own face (`surface_tangents`), or an axis
      (`axis_tangents`).
 Out: (n', 4) float32 glTF TANGENT: xyz a unit vector orthogonal to the vertex normal,
@@ -29,14 +29,10 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from OCP.BRep import BRep_Tool
-from OCP.BRepAdaptor import BRepAdaptor_Surface
-from OCP.gp import gp_Pnt, gp_Vec
-from OCP.TopLoc import TopLoc_Location
 
-from .part import Part
+from prep.mesh.part import Part
 
-# The `tangent_source` names a material or config may pick (prep.config validates them).
+# The `tangent_source` names a material or config may pick (prep.config.settings validates them).
 SOURCES = ("atlas", "surface_u", "surface_v", "axis")
 
 # A UV triangle is treated as zero-area when the sine of its UV corner angle is below
@@ -382,10 +378,10 @@ def uv_tangents(positions, normals, texcoord, triangles, *,
 
 # --------------------------------------------------------------------------- from the exact surface
 
-def _surface_derivatives(part: Part, faces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(Su, Sv, has_surface): OCCT's first derivatives at each vertex's (u, v) on its own
-    face, in the part frame (the adaptor applies the face's location, as the
-    tessellation's evaluation does); NaN rows for faces without a surface."""
+def _surface_derivatives(part: Part, surfaces) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Su, Sv, has_surface): the first derivatives at each vertex's (u, v) on its own
+    face, in the part frame (`prep.kernel.surface.FaceSurfaces.derivatives`); NaN rows
+    for faces without a surface."""
     n = len(part.positions)
     su = np.full((n, 3), np.nan)
     sv = np.full((n, 3), np.nan)
@@ -394,22 +390,17 @@ def _surface_derivatives(part: Part, faces) -> tuple[np.ndarray, np.ndarray, np.
     uv = np.asarray(part.surface_uv, dtype=np.float64)
     order = np.argsort(vf, kind="stable")
     starts = np.flatnonzero(np.r_[True, vf[order][1:] != vf[order][:-1]])
-    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
     for s, e in zip(starts, np.r_[starts[1:], n]):
         idx = order[s:e]
-        face = faces[int(vf[idx[0]])]
-        if BRep_Tool.Surface_s(face, TopLoc_Location()) is None:
+        f = int(vf[idx[0]])
+        if not surfaces.has_surface(f):
             continue  # tessellated-only face: no parameters to follow
-        adaptor = BRepAdaptor_Surface(face, True)
-        for i in idx:
-            adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
-            su[i] = du.Coord()
-            sv[i] = dv.Coord()
+        su[idx], sv[idx] = surfaces.derivatives(f, uv[idx])
         has[idx] = True
     return su, sv, has
 
 
-def surface_tangents(part: Part, faces, direction: str = "u") -> np.ndarray:
+def surface_tangents(part: Part, surfaces, direction: str = "u") -> np.ndarray:
     """Tangents along the exact surface's parameter direction: ∂S/∂u or ∂S/∂v of each
     vertex's own face at its surface_uv, projected orthogonal to the stored normal and
     normalised. For brush directions (anisotropy) that follow the CAD geometry: on a
@@ -417,7 +408,8 @@ def surface_tangents(part: Part, faces, direction: str = "u") -> np.ndarray:
 
     Args:
         part: the meshed part (its normals, surface_uv, vertex_face, triangles).
-        faces: the B-rep faces indexed like part.vertex_face (`CadPrototype.faces`).
+        surfaces: the exact surfaces of the B-rep faces, indexed like part.vertex_face
+            (`prep.kernel.surface.FaceSurfaces`).
         direction: "u" or "v".
 
     Returns:
@@ -427,7 +419,7 @@ def surface_tangents(part: Part, faces, direction: str = "u") -> np.ndarray:
     or its opposite, whichever makes (T, B, N) right-handed about the stored (outward)
     normal. That is the frame of an unmirrored texture whose s runs along the chosen
     parameter, so:
-      * it is what `uv_tangents` (MikkTSpace) gives, w included, on `prep.uv`'s surface
+      * it is what `uv_tangents` (MikkTSpace) gives, w included, on `prep.mesh.uv`'s surface
         texcoords (per face s = a u + b v, t = ±c v, t flipped so the texture is not
         mirrored from outside: holding t fixed holds v fixed, so dP/ds is along ∂S/∂u);
       * a brush rotation (KHR_materials_anisotropy turns from T towards B) turns the same
@@ -449,7 +441,7 @@ def surface_tangents(part: Part, faces, direction: str = "u") -> np.ndarray:
     nrm = _unit_normals(part.normals)
     vf = np.asarray(part.vertex_face)
     tri = np.asarray(part.triangles, dtype=np.int64)
-    su, sv, has = _surface_derivatives(part, faces)
+    su, sv, has = _surface_derivatives(part, surfaces)
     main, other = (su, sv) if direction == "u" else (sv, su)
     # Per face derivative scale, for the relative singularity tests.
     mag = np.where(has, np.maximum(np.linalg.norm(np.nan_to_num(su), axis=1),
@@ -472,7 +464,7 @@ def surface_tangents(part: Part, faces, direction: str = "u") -> np.ndarray:
 
     bad = np.flatnonzero(~ok & has)
     if len(bad):
-        t[bad], ok[bad] = _nudged(part, faces, tri, bad, direction, nrm, scale)
+        t[bad], ok[bad] = _nudged(part, surfaces, tri, bad, direction, nrm, scale)
     t, ok = _fill_from_neighbours(t, ok, nrm, tri)
     rest = ~ok & has
     if rest.any():
@@ -487,7 +479,7 @@ def surface_tangents(part: Part, faces, direction: str = "u") -> np.ndarray:
     return _finish(t, ok, nrm, np.ones(n))
 
 
-def _nudged(part, faces, tri, bad, direction, nrm, scale) -> tuple[np.ndarray, np.ndarray]:
+def _nudged(part, surfaces, tri, bad, direction, nrm, scale) -> tuple[np.ndarray, np.ndarray]:
     """For singular vertices `bad`: the chosen derivative at the centroid of the (u, v) of
     their edge neighbours on the same face, projected into the vertex's tangent plane.
     Returns (tangents (k, 3), ok (k,))."""
@@ -503,17 +495,13 @@ def _nudged(part, faces, tri, bad, direction, nrm, scale) -> tuple[np.ndarray, n
     count = np.bincount(a[sel], minlength=len(uv))
     out = np.zeros((len(bad), 3))
     ok = np.zeros(len(bad), dtype=bool)
-    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
-    adaptors: dict[int, BRepAdaptor_Surface] = {}
     for j, i in enumerate(bad):
         if count[i] == 0:
             continue
         f = int(vf[i])
-        if f not in adaptors:
-            adaptors[f] = BRepAdaptor_Surface(faces[f], True)
         c = acc[i] / count[i]
-        adaptors[f].D1(c[0], c[1], pnt, du, dv)
-        d = np.array((du if direction == "u" else dv).Coord())
+        du, dv = surfaces.derivatives(f, c[None, :])
+        d = (du if direction == "u" else dv)[0]
         d = d - nrm[i] * float(d @ nrm[i])
         length = float(np.linalg.norm(d))
         if length > _SINGULAR_REL * scale[i]:
@@ -576,19 +564,19 @@ def frame_errors(normals, tangent) -> dict:
             "max_w_error": werr if finite else inf}
 
 
-def with_tangents(part: Part, source: str, faces=None, axis=(0.0, 1.0, 0.0)) -> Part:
+def with_tangents(part: Part, source: str, surfaces=None, axis=(0.0, 1.0, 0.0)) -> Part:
     """`part` with `tangent` from `source` (one of SOURCES): "atlas" needs part.texcoord
-    and may split vertices (mirrored UVs); "surface_u" / "surface_v" need the B-rep
-    `faces` indexed like part.vertex_face; "axis" projects `axis`."""
+    and may split vertices (mirrored UVs); "surface_u" / "surface_v" need the faces'
+    exact `surfaces` (`prep.kernel.surface.FaceSurfaces`) indexed like part.vertex_face; "axis" projects `axis`."""
     if source == "atlas":
         if part.texcoord is None:
             raise ValueError(f"part '{part.name}': tangent source 'atlas' needs texture coordinates")
         tangent, split = uv_tangents(part.positions, part.normals, part.texcoord, part.triangles)
         return split.apply(part, tangent)
     if source in ("surface_u", "surface_v"):
-        if faces is None:
-            raise ValueError(f"tangent source {source!r} needs the B-rep faces")
-        return dataclasses.replace(part, tangent=surface_tangents(part, faces, source[-1]))
+        if surfaces is None:
+            raise ValueError(f"tangent source {source!r} needs the B-rep faces' surfaces")
+        return dataclasses.replace(part, tangent=surface_tangents(part, surfaces, source[-1]))
     if source == "axis":
         return dataclasses.replace(part, tangent=axis_tangents(part.normals, axis))
     raise ValueError(f"tangent source must be one of {', '.join(SOURCES)}, not {source!r}")

@@ -12,7 +12,7 @@ the run-only settings such as jobs and the executor are left out) and prep's ver
 prep may write other bytes). Where only the per-part settings changed (an override, a
 material rule, a user preset), a second key without them finds the last run's record, and
 the worker, once it has read the file, compares the settings in effect for each of its
-parts (`prep.batch.resolved_key`): a new rim override does not rebuild a file without a
+parts (`prep.pipeline.resolved_key`): a new rim override does not rebuild a file without a
 rim. A cache record is written only after its outputs are in place, so a run
 killed between the two rebuilds that input next time rather than trusting a half-known
 state.
@@ -25,8 +25,8 @@ import json
 import os
 from pathlib import Path
 
-from . import __version__
-from .atomic import write_atomically
+from prep import __version__
+from prep.atomic import write_atomically
 
 CACHE_DIR = ".prep-cache"
 _CHUNK = 1 << 20
@@ -47,7 +47,7 @@ def keys(source: str | os.PathLike, settings) -> tuple[str, str]:
 
     Two runs that differ only in the per-part settings may still give a file the same
     settings in effect for each of its parts, which only the worker, having read the file,
-    can tell (`prep.batch.resolved_key`); the second key finds such a last run."""
+    can tell (`prep.pipeline.resolved_key`); the second key finds such a last run."""
     import dataclasses
 
     digest = file_digest(source)

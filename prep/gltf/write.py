@@ -1,7 +1,7 @@
 """Write a `Scene` as glTF 2.0 for real-time viewers: one .glb, or .gltf + .bin.
 
-In:  a `prep.part.Scene`: millimetres, 4x4 column-vector node matrices, linear RGBA colours,
-     per-face material presets (`prep.materials`).
+In:  a `prep.mesh.part.Scene`: millimetres, 4x4 column-vector node matrices, linear RGBA colours,
+     per-face material presets (`prep.materials.presets`).
 Out: the file(s), written atomically and byte-for-byte reproducibly, and a dict of byte
      counts {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "images", "json",
      "total"} (accessor and image data without alignment padding; the padded JSON chunk;
@@ -58,7 +58,7 @@ import numpy as np
 from prep import __version__
 from prep.atomic import write_atomically
 from prep.errors import PrepError
-from prep.part import Part, Scene
+from prep.mesh.part import Part, Scene
 
 MM_TO_M = 1e-3
 NEUTRAL_GREY = (0.8, 0.8, 0.8, 1.0)
@@ -161,7 +161,7 @@ class _Builder:
                  double_sided: bool = False) -> int:
         """The glTF material for a CAD colour under a preset (None: plain, in the colour),
         double-sided for open surfaces."""
-        from .materials import PRESETS
+        from prep.materials.presets import PRESETS
 
         preset = preset or PRESETS["plain"]
         rgb = tuple(rgba[:3]) if preset.color is None else tuple(float(c) for c in preset.color)
@@ -405,7 +405,7 @@ def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
 def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | None = None,
               lods: tuple = (), double_sided: bool = False) -> tuple[int | None, np.ndarray, list[int]]:
     """Add the mesh of `part` and one mesh per level in `lods` (Parts over the same
-    vertices, `prep.lod`); return (mesh index or None, origin mm, the levels' mesh
+    vertices, `prep.mesh.lod`); return (mesh index or None, origin mm, the levels' mesh
     indices). A level's primitives reuse the full mesh's vertex accessors: it adds only an
     index buffer."""
     tris = np.asarray(part.triangles, dtype=np.int64)
@@ -515,7 +515,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
 def primitive_keys(part: Part) -> tuple[np.ndarray, np.ndarray]:
     """What splits a part into primitives: (keys (k, 5) float32, the distinct (RGBA, material
     index or -1) of its faces, sorted; face_group (n_faces,) int64 index into keys).
-    Resolved per B-rep face (few) rather than per triangle; `prep.lod` groups by it too."""
+    Resolved per B-rep face (few) rather than per triangle; `prep.mesh.lod` groups by it too."""
     face_mat = (np.full(part.n_faces, -1.0, dtype=np.float32) if part.face_material is None
                 else np.asarray(part.face_material, dtype=np.float32))
     keys, face_group = np.unique(np.column_stack([_face_colors(part), face_mat]), axis=0,
@@ -588,7 +588,7 @@ def _f32_float(v: np.float32) -> float:
 
 
 def _hex_name(rgba: tuple[float, float, float, float]) -> str:
-    from .materials import srgb_encode
+    from prep.materials.presets import srgb_encode
 
     def srgb8(c: float) -> int:
         return int(round(255 * srgb_encode(c)))
@@ -619,8 +619,8 @@ def _rgb(values) -> list[float]:
 
 
 def _png(b: _Builder, kind: str, *args) -> bytes:
-    """The PNG of one of prep's procedural textures (`prep.textures`), made once per file."""
-    from . import textures
+    """The PNG of one of prep's procedural textures (`prep.materials.textures`), made once per file."""
+    from prep.materials import textures
 
     key = (kind,) + args
     if key not in b._png_cache:
@@ -649,7 +649,7 @@ def _ndf_scale(preset, png: bytes) -> float:
 
     From the PNG's own texels, generated or painted alike: the 16-bit values written, not
     the floats they were quantised from, are what a renderer multiplies."""
-    from .textures import decode_png
+    from prep.materials.textures import decode_png
 
     texel = decode_png(png)
     if texel.ndim == 3:
@@ -668,7 +668,7 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
     """The glTF material of `preset` in colour `rgba` (linear): the core PBR fallback, the
     KHR extensions the preset uses, and `PREP_materials_shading` for prep's renderer
     (prep/schema/PREP_materials_shading.md)."""
-    from .materials import anisotropy_of
+    from prep.materials.presets import anisotropy_of
 
     pbr: dict = {"baseColorFactor": _rgb(rgba), "metallicFactor": _num(preset.metallic),
                  "roughnessFactor": _num(preset.roughness)}

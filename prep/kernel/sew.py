@@ -15,7 +15,7 @@ What sewing leaves free is the part's true boundary (the outer edge of a panel) 
 wider than the tolerance; `SewResult.free_boundary_length_mm` measures it, so the mesh
 stage can tell cracks from real boundaries.
 
-Like `prep.cad` and `prep.tessellate`, this module works on the exact B-rep, through OCP.
+Like `prep.kernel.read` and `prep.kernel.tessellate`, this module works on the exact B-rep, through OCP.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 from OCP.TopTools import TopTools_IndexedDataMapOfShapeListOfShape, TopTools_IndexedMapOfShape
 
-from .cad import CadPrototype
+from prep.kernel.read import CadPrototype
 
 # Bounds of the default sewing tolerance, mm (see default_sewing_tolerance).
 MIN_SEWING_TOLERANCE_MM = 1e-4
@@ -137,7 +137,7 @@ class SewResult:
 
 
 def face_map(shape) -> TopTools_IndexedMapOfShape:
-    """The shape's unique faces in TopExp.MapShapes order: the order `prep.cad` gives
+    """The shape's unique faces in TopExp.MapShapes order: the order `prep.kernel.read` gives
     `CadPrototype.faces` and every later stage indexes them by."""
     fmap = TopTools_IndexedMapOfShape()
     TopExp.MapShapes_s(shape, TopAbs_FACE, fmap)
@@ -179,7 +179,7 @@ def free_boundary(shape) -> tuple[int, float]:
 def free_edge_points(shape, spacing_mm: float, max_points_per_edge: int = 20000) -> np.ndarray:
     """(k, 3) float64 points along the shape's free edges, about `spacing_mm` apart by arc
     length (each edge's ends included): the B-rep's own word on where its true boundary is,
-    for the mesh stage (`prep.weld.heal_mesh`'s boundary_points)."""
+    for the mesh stage (`prep.mesh.heal.heal_mesh`'s boundary_points)."""
     from OCP.BRepAdaptor import BRepAdaptor_Curve
     from OCP.GCPnts import GCPnts_QuasiUniformAbscissa
 
@@ -388,7 +388,7 @@ def sew(shape, *, tolerance_mm: float, max_faces: int = 20000,
 
 
 def prototype_with_shape(proto: CadPrototype, sewn) -> CadPrototype:
-    """A prototype of the sewn shape, ready for `prep.tessellate.mesh_prototype`: its faces
+    """A prototype of the sewn shape, ready for `prep.kernel.tessellate.mesh_prototype`: its faces
     in TopExp.MapShapes order, each face keeping the colour of the input face it came from
     (NaN where it came from no traceable face). `sewn` is the `SewResult` (whose history
     maps the faces) or a bare shape (faces matched to the prototype's by identity only)."""

@@ -5,7 +5,7 @@ Out: `Part` (triangles grouped by B-rep face, per-vertex exact-surface data) and
      (the CAD assembly tree whose leaves reference parts by index, so instances share one
      prototype mesh).
 Units: millimetres and the part's own frame everywhere; glTF conversion to metres happens
-only in `prep.gltf`.
+only in `prep.gltf.write`.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ import numpy as np
 @dataclass(frozen=True, eq=False)
 class Part:
     """A meshed prototype shape. Out of tessellation, vertices are not shared between B-rep
-    faces, so every per-face quantity is exact; after welding (`prep.weld`) a vertex may
+    faces, so every per-face quantity is exact; after welding (`prep.mesh.heal`) a vertex may
     serve several faces, and `vertex_face`/`surface_uv` are then those of one of them.
 
     Attributes:
@@ -35,10 +35,10 @@ class Part:
         face_colors: (n_faces, 4) float32, linear RGBA of each face; rows of NaN where a face
             has no colour of its own (it then takes `color`).
         color: (4,) float32 linear RGBA of the part, or None where the CAD file gives none.
-        texcoord: (n, 2) float32 texture coordinates (`prep.uv`: one unit is the scene's mm
+        texcoord: (n, 2) float32 texture coordinates (`prep.mesh.uv`: one unit is the scene's mm
             per texture repeat), or None where no material of the part samples a texture.
         tangent: (n, 4) float32, glTF TANGENT: xyz unit and orthogonal to the normal, w = +1
-            or -1 the bitangent's sign (`prep.tangents`), or None where none is needed.
+            or -1 the bitangent's sign (`prep.mesh.tangents`), or None where none is needed.
         face_material: (n_faces,) int32 index of each face's material in `Scene.materials`,
             or None: then every face gets a plain material in its CAD colour.
     """
@@ -123,16 +123,16 @@ class Scene:
         unit: the length unit the file was written in ("mm", "inch", "m", ...); the data is
             already converted to mm.
         extras: provenance and settings to carry into the output (JSON-serialisable).
-        materials: the `prep.materials.Preset`s that `Part.face_material` indexes.
+        materials: the `prep.materials.presets.Preset`s that `Part.face_material` indexes.
         part_extras: per part, a JSON-serialisable dict written as its mesh's extras
             (provenance: part id, tolerance asked, deviation measured), or () for none.
-        mm_per_repeat: mm of surface per TEXCOORD_0 unit (`prep.uv`), which sets the
+        mm_per_repeat: mm of surface per TEXCOORD_0 unit (`prep.mesh.uv`), which sets the
             tiling of the materials' textures.
         double_sided: per part, whether it is an open surface (sheet metal, a panel's
             skin) whose back a viewer may see: its materials get glTF's doubleSided, so
             viewers neither cull nor darken that side; () for all closed.
         part_lods: per part, its coarser levels as ((Part over the same vertices,
-            screen coverage), ...) (`prep.lod`), or () for none.
+            screen coverage), ...) (`prep.mesh.lod`), or () for none.
         up_axis: which axis of the data is up: "z" (CAD's convention) makes the glTF writer
             turn the roots -90 degrees about X, since glTF's up is +Y; "y" writes as is.
     """

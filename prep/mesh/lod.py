@@ -5,7 +5,7 @@ In:  a welded `Part` (mm), target triangle fractions (each in (0, 1), decreasing
 Out: per level a `Part` sharing the input's vertex arrays (only `triangles` and
      `triangle_face` differ) and a `LodInfo`: triangles, the Hausdorff distance to the full
      mesh (mm, measured both ways with pymeshlab), and the screen coverage below which
-     the level is drawn (MSFT_lod's MSFT_screencoverage, written by `prep.gltf`).
+     the level is drawn (MSFT_lod's MSFT_screencoverage, written by `prep.gltf.write`).
 Units: mm; coverage is a fraction of the window height.
 
 Why meshoptimizer (bench/lod.py, bench/results/lod.json): of the three simplifiers the
@@ -13,8 +13,8 @@ field offers (fast-simplification, meshoptimizer, pymeshlab's quadric edge colla
 is the only one that reached every target with open boundaries and UV seams intact, at
 10-20x the others' speed. It only drops indices and never moves or makes a vertex, so a
 level keeps the exact-surface positions, normals, UVs and tangents of the vertices it
-keeps, and `prep.gltf` can give it the full mesh's vertex accessors (a level costs its
-index buffer only). Each primitive group (CAD colour and material, what `prep.gltf` makes
+keeps, and `prep.gltf.write` can give it the full mesh's vertex accessors (a level costs its
+index buffer only). Each primitive group (CAD colour and material, what `prep.gltf.write` makes
 one primitive of) is simplified alone with its border locked: group borders, crease splits
 and UV seams are borders in the index topology, so no crack or seam can open there.
 """
@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .part import Part
+from prep.mesh.part import Part
 
 # Screen height the coverage thresholds are computed for: a level is drawn where its
 # error projects to at most one pixel of a 1080-line view.
@@ -56,8 +56,8 @@ class LodInfo:
 
 def group_keys(part: Part) -> np.ndarray:
     """(n_triangles,) int64: the primitive group of each triangle (colour and material of
-    its face), the groups `prep.gltf` writes one primitive each for."""
-    from .gltf import primitive_keys
+    its face), the groups `prep.gltf.write` writes one primitive each for."""
+    from prep.gltf.write import primitive_keys
 
     return primitive_keys(part)[1][np.asarray(part.triangle_face)]
 

@@ -5,7 +5,7 @@ In:  a YAML file, either a job (`load_job`: inputs, output and settings, e.g.
      optional profile name, and command-line flags (`apply_cli`).
 Out: one frozen `Settings` (plus, for a job, a `Job` with resolved paths). Per part,
      `Settings.for_part(name)` applies the matching override and
-     `Settings.mesh_settings(diagonal_mm)` gives the `prep.tessellate.MeshSettings` the
+     `Settings.mesh_settings(diagonal_mm)` gives the `prep.kernel.tessellate.MeshSettings` the
      tessellation stage takes.
 Units: lengths in mm, angles in degrees, times in seconds; `chord_tolerance_rel` is a
      fraction of the part's bounding-box diagonal.
@@ -35,7 +35,7 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
       mesh_algo: delabella       # delabella | watson
     healing:
       sew: true                  # sew coincident B-rep edges with OCCT before meshing
-      sewing_tolerance_mm: null  # > 0, or null: derived per part (prep.heal)
+      sewing_tolerance_mm: null  # > 0, or null: derived per part (prep.kernel.sew)
       sew_max_faces: 20000       # parts with more faces are meshed unsewn (reported)
       sew_max_seconds: 120       # sewing time bound per part, s (reported when hit)
       weld: true                 # zip T-junctions and gaps, weld vertices after meshing
@@ -54,7 +54,7 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
         chord_tolerance_mm: 0.05 # any tessellation key except mesh_algo, and
                                  # sew, sewing_tolerance_mm, weld, crease_deg,
         material: brushed_aluminium  # material, uv_mode, tangent_source
-    material: null               # preset name (prep.materials: what it needs from the mesh)
+    material: null               # preset name (prep.materials.presets: what it needs from the mesh)
     jobs: 1                      # >= 1
     part_timeout_s: 900          # per input file, s: a worker running longer is killed
     name_codepage: auto          # "auto" or a Python text codec (cp1252, shift_jis, ...)
@@ -71,7 +71,7 @@ YAML layout (every key optional unless marked; unknown keys are errors at every 
     report_html: true            # OUT/report.html beside report.json
     lods: [0.5, 0.1]             # coarser levels (MSFT_lod), fractions of the triangles; [] none
     materials:                   # top level only (not in profiles)
-      presets:                   # the user's, over prep.materials.PRESETS
+      presets:                   # the user's, over prep.materials.presets.PRESETS
         blue_paint: {base: metallic_paint, color: "#1030a0", specular_exponent: 90}
       rules:                     # in order, the first that matches a face wins
         - {name: ["*rim*", "*felge*"], preset: brushed_aluminium}  # part/instance names
@@ -109,14 +109,14 @@ from typing import TYPE_CHECKING, Any, Callable, Iterable, NoReturn
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
-from .errors import ConfigError, TessellationError
-from .materials import (DEFAULT_PRESET, DEFAULT_RULES, MODELS, PRESET_FIELDS, PRESETS, TANGENT_SOURCES,
+from prep.errors import ConfigError, TessellationError
+from prep.materials.presets import (DEFAULT_PRESET, DEFAULT_RULES, MODELS, PRESET_FIELDS, PRESETS, TANGENT_SOURCES,
                         Preset, Rule, derive, parse_color)
 
-if TYPE_CHECKING:  # prep.tessellate imports OCP, which a config check should not need
-    from .tessellate import MeshSettings
+if TYPE_CHECKING:  # prep.kernel.tessellate imports OCP, which a config check should not need
+    from prep.kernel.tessellate import MeshSettings
 
-MESH_ALGOS = ("delabella", "watson")  # the keys of prep.tessellate._ALGOS (a test checks)
+MESH_ALGOS = ("delabella", "watson")  # the keys of prep.kernel.tessellate._ALGOS (a test checks)
 
 # The fields an override may set: the ones that change how one part is meshed. The mesher
 # and the run-wide keys stay the same for every part of a run.
@@ -398,17 +398,17 @@ class Settings:
             coincide within the sewing tolerance share one edge (and one edge mesh).
         sewing_tolerance_mm: the sewing and crack-closing tolerance, mm, > 0; None derives
             it per part from its size and the file's tolerance
-            (`prep.heal.default_sewing_tolerance`).
+            (`prep.kernel.sew.default_sewing_tolerance`).
         sew_max_faces: parts with more faces are not sewn (sewing time grows faster than
             the face count); the report says so.
         sew_max_seconds: wall-clock bound on one part's sewing, s; a part that hits it is
             meshed unsewn and the report says so.
         weld: heal the mesh after meshing: zip T-junctions and gaps within the sewing
-            tolerance and merge coincident vertices (`prep.weld.heal_mesh`).
+            tolerance and merge coincident vertices (`prep.mesh.heal.heal_mesh`).
         crease_deg: vertex normals of two faces meeting at a point are kept apart where
             they differ by more than this, degrees, [0, 180]; shared (smooth) below.
         uv_mode: how texture coordinates are made for parts whose material samples a
-            texture (`prep.materials`): "atlas" (xatlas charts), "surface" (each face's
+            texture (`prep.materials.presets`): "atlas" (xatlas charts), "surface" (each face's
             (u, v) scaled by arc length), or None for the material's own choice. Other
             parts get none.
         tangent_source: the direction TANGENT follows where the material needs one, or
@@ -424,11 +424,11 @@ class Settings:
             surface UVs (reported).
         material: a preset name that replaces the material rules (for every part, or per
             override for the parts it matches), or None to let the rules decide.
-        material_rules: `prep.materials.Rule`s in order; the first that matches a face
+        material_rules: `prep.materials.presets.Rule`s in order; the first that matches a face
             gives its preset (by part/instance name, CAD colour, CAD layer); faces no rule
             matches get "plain".
         presets: the user's presets (YAML `materials.presets`), added to the built-in
-            ones (`prep.materials.PRESETS`); a user preset may shadow a built-in one.
+            ones (`prep.materials.presets.PRESETS`); a user preset may shadow a built-in one.
         gltf_format: "glb" (one binary file) or "gltf" (JSON + one .bin beside it).
         up_axis: the CAD data's up axis, "z" (CATIA, ICEM Surf, most CAD) or "y"; glTF's up
             is +Y, so Z-up data is turned -90 degrees about X at the roots of the tree.
@@ -536,8 +536,8 @@ class Settings:
 
     def presets_of(self, names: tuple[str, ...], face_rgb: list, face_layers: list) -> list[Preset]:
         """The preset of each face of a part (call on for_part()'s result): `material`
-        when set, else the first matching rule (`prep.materials.assign`)."""
-        from .materials import assign
+        when set, else the first matching rule (`prep.materials.presets.assign`)."""
+        from prep.materials.presets import assign
 
         table = self.preset_table()
         if self.material is not None:
@@ -559,7 +559,7 @@ class Settings:
         `diagonal_mm` (only used to resolve chord_tolerance_rel). Call on for_part()'s
         result: overrides are not looked at here. Raises TessellationError when a
         relative tolerance meets a part of zero (or unknown) size."""
-        from .tessellate import MeshSettings
+        from prep.kernel.tessellate import MeshSettings
 
         tol = self.chord_tolerance_mm
         if self.chord_tolerance_rel is not None:
@@ -660,7 +660,7 @@ def _has_magic(s: str) -> bool:
 
 def expand_inputs(inputs: Iterable[str]) -> list[str]:
     """Globs replaced by the paths they match (sorted; `**` recurses); other entries kept.
-    Feed the result to prep.cad.find_cad_files, which expands directories."""
+    Feed the result to prep.kernel.read.find_cad_files, which expands directories."""
     out: list[str] = []
     for item in inputs:
         out.extend(sorted(glob.glob(item, recursive=True)) if _has_magic(item) else [item])

@@ -1,9 +1,9 @@
 """Texture coordinates for parts whose material samples a texture: per-part xatlas atlases,
 or each B-rep face's own (u, v) scaled to arc length, at one texel density for a scene.
 
-In:  a `prep.part.Part` (welded or not), the prototype's B-rep faces (indexed like
-     `vertex_face` / `triangle_face`; for the surface mode and the atlas mode's fallback)
-     and `UVSettings`.
+In:  a `prep.mesh.part.Part` (welded or not), the exact surfaces of the prototype's B-rep
+     faces (a `prep.kernel.surface.FaceSurfaces`, indexed like `vertex_face` /
+     `triangle_face`; for the surface mode and the atlas mode's fallback) and `UVSettings`.
 Out: a new Part with `texcoord` (n', 2) float32 set, its vertices split where one vertex
      needs two texcoords (chart and face boundaries, seams), every per-vertex array
      gathered through the split, and a `UVReport`.
@@ -23,8 +23,9 @@ vertex; the report counts the mirrored triangles).
 Time: xatlas can take hours on bad meshes, so it runs in a child process (multiprocessing
 "spawn": the caller has OCCT threads, which a fork would copy mid-flight) that is killed
 after `max_seconds`; the part then gets surface-mode texcoords and the report says why.
-This module imports OCP only inside `surface_texcoords` (lazily), so the child, which
-imports this module to find its entry point, loads numpy and xatlas only.
+This module imports no OCP: the exact surfaces come in as a `prep.kernel.surface.FaceSurfaces`,
+and the xatlas child, which imports this module to find its entry point, loads numpy and
+xatlas only.
 """
 
 from __future__ import annotations
@@ -39,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .part import Part
+from prep.mesh.part import Part
 
 MODES = ("atlas", "surface")
 
@@ -266,70 +267,6 @@ def _empty(part: Part, settings: UVSettings, t0: float) -> tuple[Part, UVReport]
 # splitting.
 
 
-def _period(adaptor, which: str) -> float | None:
-    """The period of a periodic or closed direction ("U" or "V") of a face's surface."""
-    if getattr(adaptor, f"Is{which}Periodic")():
-        return float(getattr(adaptor, f"{which}Period")())
-    if getattr(adaptor, f"Is{which}Closed")():
-        first = float(getattr(adaptor, f"First{which}Parameter")())
-        last = float(getattr(adaptor, f"Last{which}Parameter")())
-        span = last - first
-        return span if math.isfinite(span) and span > 0 else None
-    return None
-
-
-def _face_geometry(face, scale: float):
-    """(ShapeAnalysis_Surface, periods (T_u, T_v), domain ((u0, u1), (v0, v1)), singular
-    points) of a B-rep face, or None for a face without a surface. A period is None where
-    the surface is neither periodic nor closed in that direction.
-    Singular points: [(xyz (3,), free axis 0 = u / 1 = v, distance mm)], the poles and
-    apexes (degenerated edges), where one parameter is arbitrary."""
-    from OCP.BRep import BRep_Tool
-    from OCP.BRepAdaptor import BRepAdaptor_Surface
-    from OCP.BRepTools import BRepTools
-    from OCP.gp import gp_Pnt2d
-    from OCP.ShapeAnalysis import ShapeAnalysis_Surface
-    from OCP.TopAbs import TopAbs_EDGE
-    from OCP.TopExp import TopExp, TopExp_Explorer
-    from OCP.TopLoc import TopLoc_Location
-    from OCP.TopoDS import TopoDS
-
-    if face is None or BRep_Tool.Surface_s(face, TopLoc_Location()) is None:
-        return None
-    adaptor = BRepAdaptor_Surface(face, False)
-    u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
-    singular = []
-    exp = TopExp_Explorer(face, TopAbs_EDGE)
-    while exp.More():
-        edge = TopoDS.Edge_s(exp.Current())
-        exp.Next()
-        if not BRep_Tool.Degenerated_s(edge):
-            continue
-        a, b = gp_Pnt2d(), gp_Pnt2d()
-        BRep_Tool.UVPoints_s(edge, face, a, b)
-        free = 0 if abs(b.X() - a.X()) >= abs(b.Y() - a.Y()) else 1
-        xyz = np.array(adaptor.Value(a.X(), a.Y()).Coord())
-        vtx = TopExp.FirstVertex_s(edge)
-        tol = 10.0 * BRep_Tool.Tolerance_s(vtx) if not vtx.IsNull() else 0.0
-        singular.append((xyz, free, max(tol, 1e-7 * scale)))
-    # The surface with the face's location applied, as the tessellation's (u, v) and the
-    # part's positions are (prep.tessellate.distances uses the same).
-    sas = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face))
-    return sas, (_period(adaptor, "U"), _period(adaptor, "V")), ((u0, u1), (v0, v1)), singular
-
-
-def _project(sas, points: np.ndarray, scale: float) -> np.ndarray:
-    """(k, 2) (u, v) of points (k, 3) mm projected onto a surface."""
-    from OCP.gp import gp_Pnt
-
-    out = np.empty((len(points), 2))
-    p = gp_Pnt()
-    for i, xyz in enumerate(points.tolist()):
-        p.SetCoord(*xyz)
-        out[i] = sas.ValueOfUV(p, 1e-9 * scale).Coord()
-    return out
-
-
 def _unwrap(uv: np.ndarray, period: float | None, bounds: tuple[float, float],
             free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """One coordinate of a face's corners uv (t, 3): (integer period shifts (t, 3), the
@@ -411,12 +348,12 @@ def _planar(pos: np.ndarray) -> np.ndarray:
     return c @ basis.T
 
 
-def surface_texcoords(part: Part, faces, settings: UVSettings) -> tuple[Part, UVReport]:
+def surface_texcoords(part: Part, surfaces, settings: UVSettings) -> tuple[Part, UVReport]:
     """Texcoords from each B-rep face's (u, v), scaled to arc length (see the notes above):
     texcoord = R (u, v) / mm_per_repeat per face, shifted by whole repeats so that each
     face's texcoords start in [0, 1) (small numbers keep float32 precise; whole repeats
-    keep the tiling continuous within the face). `faces`: the prototype's B-rep faces,
-    indexed like `triangle_face`; None maps every face by planar projection. Returns
+    keep the tiling continuous within the face). `surfaces`: the prototype's
+    `FaceSurfaces`, indexed like `triangle_face`; None maps every face by planar projection. Returns
     (part with texcoord, vertices split per face and seam side, report)."""
     t0 = time.perf_counter()
     if len(part.triangles) == 0:
@@ -444,15 +381,15 @@ def surface_texcoords(part: Part, faces, settings: UVSettings) -> tuple[Part, UV
         tri = order[s:e]
         cidx = (3 * tri[:, None] + np.arange(3)).reshape(-1)  # this face's corners
         v = corner_v[cidx]
-        geom = _face_geometry(faces[f], scale) if faces is not None and 0 <= f < len(faces) else None
+        geom = surfaces.geometry(f, scale) if surfaces is not None else None
         uv = corner_uv[cidx]
         usable = geom is not None
         if usable:
-            sas, per, dom, singular = geom
+            per, dom, singular = geom.periods, geom.domain, geom.singular
             foreign = part.vertex_face[v] != f
             if foreign.any():
                 fv = np.unique(v[foreign])
-                puv = _project(sas, P[fv], scale)
+                puv = geom.project(P[fv])
                 projected += len(fv)
                 uv[foreign] = puv[np.searchsorted(fv, v[foreign])]
             usable = bool(np.isfinite(uv).all())
@@ -646,11 +583,11 @@ def _atlas_from_result(part: Part, res: dict, mm: float) -> tuple[np.ndarray, np
     return vm, idx, texel / tpu / mm
 
 
-def atlas_texcoords(part: Part, settings: UVSettings, faces=None) -> tuple[Part, UVReport]:
+def atlas_texcoords(part: Part, settings: UVSettings, surfaces=None) -> tuple[Part, UVReport]:
     """Texcoords from an xatlas atlas of the part, one texcoord unit = mm_per_repeat mm
     (see the notes above), charts packed at the settings' resolution and padding. Vertices
     are split along chart boundaries (xatlas's vertex mapping). Past `max_seconds` or on
-    any xatlas failure the part gets `surface_texcoords(part, faces, settings)` instead,
+    any xatlas failure the part gets `surface_texcoords(part, surfaces, settings)` instead,
     and the report says so (fallback, fallback_reason)."""
     t0 = time.perf_counter()
     if len(part.triangles) == 0:
@@ -670,7 +607,7 @@ def atlas_texcoords(part: Part, settings: UVSettings, faces=None) -> tuple[Part,
         res, reason = _run_xatlas(pos32, tri32, nor32, _xatlas_options(settings), float(settings.max_seconds))
     built = _atlas_from_result(part, res, mm) if res is not None else reason
     if isinstance(built, str):
-        out, rep = surface_texcoords(part, faces, settings)
+        out, rep = surface_texcoords(part, surfaces, settings)
         return out, dataclasses.replace(
             rep, fallback=True, fallback_reason=built, seconds=time.perf_counter() - t0,
             xatlas_seconds=None if res is None else float(res["seconds"]))
@@ -683,10 +620,10 @@ def atlas_texcoords(part: Part, settings: UVSettings, faces=None) -> tuple[Part,
     return out, report
 
 
-def texcoords(part: Part, faces, settings: UVSettings) -> tuple[Part, UVReport]:
+def texcoords(part: Part, surfaces, settings: UVSettings) -> tuple[Part, UVReport]:
     """Texcoords by `settings.mode`: "atlas" (falling back to "surface" past the time
-    bound or on failure) or "surface". `faces`: the prototype's B-rep faces, indexed like
-    `triangle_face` (`CadPrototype.faces`)."""
+    bound or on failure) or "surface". `surfaces`: the prototype's `FaceSurfaces`, indexed
+    like `triangle_face`."""
     if settings.mode == "surface":
-        return surface_texcoords(part, faces, settings)
-    return atlas_texcoords(part, settings, faces=faces)
+        return surface_texcoords(part, surfaces, settings)
+    return atlas_texcoords(part, settings, surfaces=surfaces)

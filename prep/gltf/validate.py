@@ -3,8 +3,8 @@
 In:  paths of .glb / .gltf files.
 Out: {path: {"path", "numErrors", "numWarnings", "numInfos", "numHints", "truncated",
      "messages", "info", "validator"}} straight from the official validator (npm `gltf-validator`,
-     pinned in prep/validator/package.json), run by `node` through
-     prep/validator/validate.mjs, all files in one node process.
+     pinned in prep/gltf/validator/package.json), run by `node` through
+     prep/gltf/validator/validate.mjs, all files in one node process.
 Units: none (the validator reports in the file's own terms).
 
 Where the validator comes from, first match wins:
@@ -26,7 +26,7 @@ from pathlib import Path
 
 from prep.errors import PrepError
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 VALIDATOR_SOURCE = Path(__file__).resolve().parent / "validator"
 SCRIPT = VALIDATOR_SOURCE / "validate.mjs"
 TOOLS_DIR = REPO_ROOT / ".tools"
@@ -36,13 +36,13 @@ PACKAGE = "gltf-validator"
 # Run from the repo root. package.json + lockfile are copied rather than installed as a
 # folder dependency because `npm install <folder>` symlinks the folder and would put
 # node_modules inside the (tracked) source tree; `npm ci` checks the lockfile's integrity.
-INSTALL_COMMAND = ("mkdir -p .tools && cp prep/validator/package.json "
-                   "prep/validator/package-lock.json .tools/ && "
+INSTALL_COMMAND = ("mkdir -p .tools && cp prep/gltf/validator/package.json "
+                   "prep/gltf/validator/package-lock.json .tools/ && "
                    "npm ci --prefix .tools --no-audit --no-fund")
 
 
 def pinned_version() -> str:
-    """The gltf-validator version prep/validator/package.json pins."""
+    """The gltf-validator version prep/gltf/validator/package.json pins."""
     with open(VALIDATOR_SOURCE / "package.json", encoding="utf-8") as f:
         return json.load(f)["dependencies"][PACKAGE]
 

@@ -1,15 +1,13 @@
-"""Find coincident vertices, count the open and non-manifold edges of a part's mesh, and
-heal it: zip T-junctions, weld cracks, keep hard edges (`heal_mesh`).
+"""Heal a part's mesh: zip T-junctions, weld cracks, fill thin holes, keep hard edges
+(`heal_mesh`).
 
 In:  positions (n, 3) float64 mm and triangles (m, 3) int64 (per-face vertices, as the
-     tessellation stage writes them); for healing a `prep.part.Part`, a tolerance and
-     optionally samples of the B-rep's free boundary (`prep.heal.free_edge_points`).
-Out: a vertex label per position (coincident vertices share one) and edge statistics;
-     the healed Part and a `WeldReport`.
+     tessellation stage writes them); for healing a `prep.mesh.part.Part`, a tolerance and
+     optionally samples of the B-rep's free boundary (`prep.kernel.sew.free_edge_points`).
+Out: the healed Part and a `WeldReport`.
 Units: mm.
 
-Coincidence is found with a k-d tree (scipy's cKDTree), not by rounding to a grid: two
-points 1e-9 mm apart on either side of a rounding boundary would round apart.
+Coincident vertices and edge counts come from `prep.mesh.edges`.
 """
 
 from __future__ import annotations
@@ -20,51 +18,16 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from .part import Part
-
-
-@dataclass(frozen=True)
-class EdgeStats:
-    """open_edges: edges used by one triangle; open_length_mm: their total length;
-    non_manifold_edges: edges used by three or more triangles."""
-
-    open_edges: int
-    open_length_mm: float
-    non_manifold_edges: int
-
-
-def merge_coincident(positions: np.ndarray, tol_mm: float) -> np.ndarray:
-    """(n,) int64 labels: vertices closer than tol_mm (transitively) share a label;
-    labels are 0..k-1 in order of first appearance."""
-    n = len(positions)
-    if n == 0:
-        return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(positions).query_pairs(tol_mm, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    # Renumber by first appearance so the labels do not depend on scipy's ordering.
-    _, first = np.unique(comp, return_index=True)
-    order = np.argsort(first)
-    remap = np.empty(len(order), dtype=np.int64)
-    remap[order] = np.arange(len(order))
-    return remap[comp]
-
-
-def edge_stats(positions: np.ndarray, triangles: np.ndarray, tol_mm: float) -> EdgeStats:
-    """Open and non-manifold edges after merging vertices within tol_mm. Triangles that
-    collapse under the merge are ignored."""
-    if len(triangles) == 0:
-        return EdgeStats(0, 0.0, 0)
-    return _label_stats(positions, triangles, merge_coincident(positions, tol_mm))
+from prep.mesh.edges import (coincidence_eps, edge_keys, label_stats,
+                             merge_coincident)
+from prep.mesh.part import Part
 
 
 # =========================================================================== mesh healing
 #
-# The stages below take a `prep.part.Part` and return a new one; they import no OCP.
+# The stages below take a `prep.mesh.part.Part` and return a new one; they import no OCP.
 # Vocabulary:
 #   eps        the part's coincidence distance, 1e-9 of its largest coordinate (at least
 #              1e-9 mm): vertices within eps are one point. OCCT writes a node of a shared
@@ -78,11 +41,6 @@ def edge_stats(positions: np.ndarray, triangles: np.ndarray, tol_mm: float) -> E
 #   protect    optional (n,) bool: vertices on the B-rep's true free boundary. They are
 #              never moved or merged beyond eps, so a panel's outer edge stays open even
 #              where it passes within the tolerance of other geometry.
-
-
-def coincidence_eps(positions: np.ndarray) -> float:
-    """The distance below which two vertices of a part are one point, mm."""
-    return 1e-9 * max(1.0, float(np.abs(positions).max(initial=0.0)))
 
 
 @dataclass(frozen=True)
@@ -155,44 +113,12 @@ def _labels(part: Part) -> np.ndarray:
     return merge_coincident(part.positions, coincidence_eps(part.positions))
 
 
-def _edge_keys(labels: np.ndarray, triangles: np.ndarray):
-    """Per half-edge (3m, triangle-major, edge k from corner k to k+1): the undirected
-    label key, whether it is collapsed (both ends one label), and its use count."""
-    t = labels[triangles]
-    a = t.reshape(-1)
-    b = t[:, [1, 2, 0]].reshape(-1)
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    n = int(hi.max()) + 1 if len(hi) else 1
-    key = lo * n + hi
-    return key, lo == hi
-
-
-def _label_stats(positions: np.ndarray, triangles: np.ndarray, labels: np.ndarray) -> EdgeStats:
-    """Open and non-manifold edges for labels already computed (`edge_stats` merges
-    the vertices first and calls this)."""
-    if len(triangles) == 0:
-        return EdgeStats(0, 0.0, 0)
-    t = labels[triangles]
-    keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])
-    tri = triangles[keep]
-    if len(tri) == 0:
-        return EdgeStats(0, 0.0, 0)
-    key, _ = _edge_keys(labels, tri)
-    _, first, counts = np.unique(key, return_index=True, return_counts=True)
-    open_ = counts == 1
-    e = first[open_]
-    a = tri.reshape(-1)[e]
-    b = tri[:, [1, 2, 0]].reshape(-1)[e]
-    length = float(np.linalg.norm(positions[a] - positions[b], axis=1).sum())
-    return EdgeStats(int(open_.sum()), length, int((counts > 2).sum()))
-
-
 def _open_half_edges(labels: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Open edges at the label level: (tri (k,), side (k,)), edge `side` of triangle `tri`
     (corner side to corner side+1) used by no other triangle."""
     if len(triangles) == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
-    key, collapsed = _edge_keys(labels, triangles)
+    key, collapsed = edge_keys(labels, triangles)
     _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
     idx = np.flatnonzero((counts[inverse] == 1) & ~collapsed)
     return idx // 3, idx % 3
@@ -509,10 +435,10 @@ def weld(part: Part, *, tolerance_mm: float, crease_deg: float = 30.0, keep_uv_s
     """
     t0 = time.perf_counter()
     labels = _labels(part)
-    before = _label_stats(part.positions, part.triangles, labels)
+    before = label_stats(part.positions, part.triangles, labels)
     boundary = _make_boundary(boundary_points, boundary_distance_mm, tolerance_mm, part.positions)
     out, out_labels, c = _weld(part, tolerance_mm, crease_deg, keep_uv_seams, protect, boundary, labels)
-    after = _label_stats(out.positions, out.triangles, out_labels)
+    after = label_stats(out.positions, out.triangles, out_labels)
     return out, WeldReport(
         open_edges_before=before.open_edges, open_length_before_mm=before.open_length_mm,
         open_edges_after=after.open_edges, open_length_after_mm=after.open_length_mm,
@@ -888,7 +814,7 @@ def heal_mesh(part: Part, *, tolerance_mm: float, crease_deg: float = 30.0,
     tolerance when larger) of the hole's longest edge, with one report against the input.
 
     `boundary_points` are samples of the sewn B-rep's free edges, at most about half the
-    tolerance apart (`prep.heal.free_edge_points(shape, tolerance_mm / 2)`). An open mesh
+    tolerance apart (`prep.kernel.sew.free_edge_points(shape, tolerance_mm / 2)`). An open mesh
     edge along them (both ends within `boundary_distance_mm`, default the tolerance, the
     midpoint within that plus the chord sag) is the true boundary: it is never closed, and
     a vertex only on such edges never moves, so only what the B-rep says is shared gets
@@ -904,7 +830,7 @@ def heal_mesh(part: Part, *, tolerance_mm: float, crease_deg: float = 30.0,
     """
     t0 = time.perf_counter()
     labels = _labels(part)
-    before = _label_stats(part.positions, part.triangles, labels)
+    before = label_stats(part.positions, part.triangles, labels)
     boundary = _make_boundary(boundary_points, boundary_distance_mm, tolerance_mm, part.positions)
     p1, deg1 = remove_degenerate(part, labels=labels)
     p2, tjunctions, labels2, dev = _zip_cracks(p1, tolerance_mm, None, boundary, labels)
@@ -912,7 +838,7 @@ def heal_mesh(part: Part, *, tolerance_mm: float, crease_deg: float = 30.0,
     p4, deg2 = remove_degenerate(p3, labels=labels3)
     width = tolerance_mm if fill_width_mm is None else max(float(fill_width_mm), tolerance_mm)
     p4, filled = _fill_small_holes(p4, labels3, boundary, width)
-    after = _label_stats(p4.positions, p4.triangles, labels3)
+    after = label_stats(p4.positions, p4.triangles, labels3)
     report = WeldReport(
         open_edges_before=before.open_edges, open_length_before_mm=before.open_length_mm,
         open_edges_after=after.open_edges, open_length_after_mm=after.open_length_mm,

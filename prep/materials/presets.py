@@ -4,7 +4,7 @@ mesh.
 In:  preset names and user presets (from the config's `materials:` section), part and
      instance names, CAD colours (linear RGBA) and layer names.
 Out: a `Preset` per face (`assign`), and per preset the vertex data it samples (`Needs`)
-     and its shading parameters, which `prep.gltf` writes as core pbrMetallicRoughness,
+     and its shading parameters, which `prep.gltf.write` writes as core pbrMetallicRoughness,
      KHR extensions and prep's own `PREP_materials_shading` (prep/schema/).
 Units: colours linear RGB in [0, 1]; lengths mm unless the name says _m; angles degrees.
 
@@ -41,7 +41,7 @@ class Needs:
         tangent: TANGENT (implies texcoord when the source is "atlas").
         tangent_source: "atlas" (MikkTSpace from TEXCOORD_0), "surface_u" / "surface_v"
             (the exact surface's derivative), "axis" (a fixed axis projected), or None.
-        uv_mode: "atlas" or "surface" (`prep.uv`), the material's preference where the
+        uv_mode: "atlas" or "surface" (`prep.mesh.uv`), the material's preference where the
             config names none.
     """
 

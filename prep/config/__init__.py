@@ -1,0 +1,2 @@
+"""Settings: one typed, frozen object, from YAML files and command-line flags.
+"""

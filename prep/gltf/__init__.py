@@ -1,0 +1,2 @@
+"""glTF 2.0: the writer, and the Khronos validator harness (its npm package in `validator/`).
+"""

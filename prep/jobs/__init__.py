@@ -1,0 +1,2 @@
+"""Batches: worker processes, the Dask executor, the incremental cache, and the batch itself.
+"""

@@ -1,0 +1,2 @@
+"""What a run says: the summary table and report.html.
+"""
