@@ -1,7 +1,9 @@
 """prep.render on a real OpenGL context (Mesa llvmpipe through EGL here): the two study
 shaders against their numpy reference, numerical stability, NDF anisotropy, the paint's
-grazing reflectance, the glTF loader and `prep preview`. No mocks, no stored images: every
-assertion is on a measured quantity.
+grazing reflectance, the glTF loader and `prep preview` (with broken files and sizes the GL
+context cannot render), and the agreement of the renderer's uniforms with the shaders'
+declarations (strict mode). No mocks, no stored images: every assertion is on a measured
+quantity.
 
 Reference comparisons render without MSAA (samples=0): then every covered pixel is exactly
 one fragment shaded at the pixel centre, and the debug attachments hold the interpolated
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REPO, RIM
 
 from prep.render import reference as ref
 from prep.render.camera import Camera
@@ -91,7 +94,7 @@ def paint_material(flakes=True, peel=True, **kw):
 
 
 def render_debug(ctx, mat, geo, cam, lights, size=(64, 64), env_radiance=(0.3, 0.32, 0.35), exposure=1.0):
-    r = Renderer(size, samples=0, ctx=ctx, debug_geometry=True, filtering="bilinear", two_sided=False)
+    r = Renderer(size, samples=0, ctx=ctx, debug_geometry=True, filtering="bilinear", two_sided=False, strict=True)
     r.set_environment(constant(env_radiance))
     gpu = r.upload(build_scene([mat], [dict(geo, material=0)]))
     frame = r.render(gpu, cam, lights, exposure=exposure)
@@ -458,9 +461,8 @@ def test_preview_bad_size(tmp_path, capsys):
 def test_preview_of_prep_batch_output(tmp_path):
     """End to end on prep's own output for the sample rim: whatever material path the GLB
     takes (PREP_materials_shading once prep.gltf.write writes it, else the core fallback), it renders."""
-    root = Path(__file__).resolve().parents[1]
-    res = subprocess.run([sys.executable, "-m", "prep.cli", "batch", str(root / "sample_cad" / "rim.step"), "-o",
-                          str(tmp_path), "--material", "brushed_aluminium", "-q"], cwd=root, capture_output=True,
+    res = subprocess.run([sys.executable, "-m", "prep.cli", "batch", str(RIM), "-o",
+                          str(tmp_path), "--material", "brushed_aluminium", "-q"], cwd=REPO, capture_output=True,
                          text=True, timeout=120)
     glb = tmp_path / "rim.glb"
     if not glb.exists():
@@ -499,3 +501,157 @@ def test_cube_faces_and_reflection_direction(ctx):
         r.release()
         centre = f.linear[8, 8, :3] * 2 - 1
         assert np.allclose(centre, axis, atol=0.1), (axis, centre)
+
+
+# --------------------------------------------------------------------------- renderer and shaders agree
+
+
+def test_every_uniform_written_is_declared_and_every_used_one_written(ctx):
+    """Strict mode on every program (the three materials, with and without a paint LUT and
+    with COLOR_0, the depth pre-pass, the benchmark's diffuse override, the tone map, debug
+    geometry or MSAA): the renderer never writes a uniform a program does not declare (it
+    would raise), and writes every uniform each linked program kept."""
+    import moderngl
+
+    colors = sphere(8, 16)
+    colors["colors"] = np.tile([0.2, 0.5, 0.7, 1.0], (len(colors["positions"]), 1))
+    mats = [ndf_material(), paint_material(), paint_material(base_lut=None), Material(model="pbr", clearcoat=0.5)]
+    scene = build_scene(mats, [dict(sphere(8, 16), material=0), dict(sphere(8, 16), material=1),
+                               dict(colors, material=2), dict(sphere(8, 16), material=3)])
+    for samples, debug in ((0, True), (4, False)):
+        r = Renderer((16, 16), samples=samples, ctx=ctx, debug_geometry=debug, strict=True)
+        gpu = r.upload(scene)
+        r.render(gpu, look((0, -4, 1)), LIGHTS)
+        r.draw(gpu, look((0, -4, 1)), LIGHTS, shader="diffuse")
+        r.finish_frame()
+        for key, prog in r.programs.items():
+            active = {name for name in prog if isinstance(prog[name], moderngl.Uniform)}
+            assert active, key
+            assert active <= r.written.get(key, set()), (key, active - r.written.get(key, set()))
+            assert r.written[key] <= r.declared[key], key
+        # The check itself: a uniform the diffuse shader lacks is an error, not a no-op.
+        with pytest.raises(AssertionError, match="'u_eye', which the diffuse program does not declare"):
+            r._set("diffuse", "u_eye", (0.0, 0.0, 0.0))
+        gpu.release()
+        r.release()
+
+
+def test_one_light_loop_and_one_light_limit(ctx):
+    """The light limit is prep.render.lights.MAX_LIGHTS alone: no shader file defines it, every
+    shading program's light arrays have that length; and one file holds the loop over the
+    lights, which the three material shaders include."""
+    from prep.render import lights
+    from prep.render.renderer import SHADER_DIR, shader_source
+
+    files = {f.name: f.read_text() for f in SHADER_DIR.iterdir() if f.suffix in (".glsl", ".frag", ".vert")}
+    assert not [n for n, text in files.items() if "#define MAX_LIGHTS" in text]
+    assert [n for n, text in files.items() if "i < u_num_lights" in text] == ["lightloop.glsl"]
+    for model in ("ndf", "paint", "pbr"):
+        assert '#include "lightloop.glsl"' in files[f"{model}.frag"]
+        src = shader_source(f"{model}.frag")
+        assert f"#define MAX_LIGHTS {lights.MAX_LIGHTS}\n" in src and "#include" not in src
+    r = Renderer((8, 8), samples=0, ctx=ctx, strict=True)
+    for model in ("ndf", "paint", "pbr"):
+        for name in ("u_light_vec", "u_light_radiance"):
+            assert r.programs[model][name].array_length == lights.MAX_LIGHTS, (model, name)
+    r.release()
+    with pytest.raises(ValueError, match=f"at most {lights.MAX_LIGHTS} lights"):
+        lights.pack([Light("directional", (0, 0, 1))] * (lights.MAX_LIGHTS + 1))
+
+
+# --------------------------------------------------------------------------- preview errors
+
+
+def _rewrite_glb(src, dst, mutate, mutate_bin=None):
+    """dst: the GLB src with its JSON passed through mutate(doc) (and its binary chunk through
+    mutate_bin(bytearray))."""
+    data = Path(src).read_bytes()
+    jlen = struct.unpack_from("<I", data, 12)[0]
+    doc = json.loads(data[20:20 + jlen])
+    blob = bytearray(data[20 + jlen + 8:])
+    mutate(doc)
+    if mutate_bin is not None:
+        mutate_bin(doc, blob)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    total = 12 + 8 + len(js) + 8 + len(blob)
+    Path(dst).write_bytes(struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
+                          + struct.pack("<II", len(blob), 0x004E4942) + bytes(blob))
+
+
+def _nan_first_position(doc, blob):
+    acc = doc["accessors"][doc["meshes"][0]["primitives"][0]["attributes"]["POSITION"]]
+    view = doc["bufferViews"][acc["bufferView"]]
+    off = view.get("byteOffset", 0) + acc.get("byteOffset", 0) + 12 * 5  # vertex 5's x
+    blob[off:off + 4] = np.array([np.nan], "<f4").tobytes()
+
+
+def _drop(key):
+    def mutate(doc):
+        del doc["accessors"][0][key]
+    return mutate
+
+
+@pytest.mark.parametrize("mutate, mutate_bin, why", [
+    (_drop("componentType"), None, "accessors[0].componentType: required field is missing"),
+    (lambda d: d["accessors"][0].update(count="12"), None,
+     "accessors[0].count: expected an integer >= 0, got the string '12'"),
+    (lambda d: d["meshes"][0]["primitives"][0]["attributes"].update(NORMAL=99), None,
+     "meshes[0].primitives[0].attributes.NORMAL: accessor 99 does not exist"),
+    (lambda d: d["materials"][1]["extensions"]["PREP_materials_shading"]["paint"].update(flakeTiling=[4]), None,
+     "materials[1].extensions.PREP_materials_shading.paint.flakeTiling: expected a finite number, got an array"),
+    (lambda d: None, _nan_first_position,
+     "meshes[0].primitives[0].attributes.POSITION: accessor 0 holds NaN or infinite values (vertex 5)"),
+], ids=["missing-field", "wrong-type", "no-such-accessor", "prep-key-type", "nan-position"])
+def test_preview_broken_gltf_one_line(tmp_path, capsys, mutate, mutate_bin, why):
+    """A broken file gives exit 2 and one line `prep: error: FILE: json.path: problem`, and no
+    picture, whatever field is broken."""
+    from prep.render.cli import main
+
+    good = tmp_path / "good.glb"
+    _sample_glb(good)
+    bad = tmp_path / "bad.glb"
+    _rewrite_glb(good, bad, mutate, mutate_bin)
+    assert main(["preview", str(bad), "-o", str(tmp_path / "o.png"), "--size", "16x16"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"prep: error: {bad}: {why}"]
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_preview_size_over_the_gl_limit(tmp_path, capsys, ctx):
+    """One pixel wider than the context renders: exit 2, one line naming the file and the
+    limit, before any allocation."""
+    from prep.render.cli import main
+    from prep.render.renderer import max_image_side
+
+    limit = max_image_side(ctx)
+    glb = tmp_path / "s.glb"
+    _sample_glb(glb)
+    assert main(["preview", str(glb), "-o", str(tmp_path / "o.png"), "--size", f"{limit + 1}x16"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"prep: error: {glb}: image size {limit + 1}x16 is over this OpenGL's limit of {limit} "
+                   f"pixels a side ({ctx.info['GL_RENDERER']})"]
+    assert not (tmp_path / "o.png").exists()
+
+
+def test_preview_8192_square(tmp_path, capsys, ctx):
+    """8192x8192 with 4x MSAA is 4 GiB of float colour samples. Where the driver cannot
+    allocate that (Mesa's llvmpipe refuses such a renderbuffer), one line and exit 2, not a
+    traceback; where it can, the picture."""
+    from prep.render.cli import main
+
+    glb = tmp_path / "s.glb"
+    _sample_glb(glb)
+    out = tmp_path / "o.png"
+    code = main(["preview", str(glb), "-o", str(out), "--size", "8192x8192"])
+    err = capsys.readouterr().err.strip().splitlines()
+    if "llvmpipe" in ctx.info["GL_RENDERER"]:
+        assert code == 2
+    if code == 2:
+        assert len(err) == 1 and err[0].startswith(f"prep: error: {glb}: cannot allocate render targets of "
+                                                   "8192x8192 pixels (4x MSAA RGBA32F, 4.0 GiB")
+        assert "this OpenGL allows" in err[0] and not out.exists()
+    else:
+        from PIL import Image
+
+        assert code == 0 and Image.open(out).size == (8192, 8192)

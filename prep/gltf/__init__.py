@@ -1,2 +1,4 @@
-"""glTF 2.0: the writer, and the Khronos validator harness (its npm package in `validator/`).
+"""glTF 2.0: the writer (`write`), the reader that validates before anything draws (`read`),
+the constants and extension keys both share (`codes`), and the Khronos validator harness
+(`validate`, its npm package in `validator/`).
 """

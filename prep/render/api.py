@@ -96,7 +96,9 @@ def preview_file(path, out_png, size=(800, 600), *, turntable: int = 0, env=None
                  samples: int = 4, exposure: float = 1.0, alpha: bool = False,
                  azimuth_deg: float = 35.0, elevation_deg: float = 25.0) -> list[Path]:
     """Render `path` to PNG(s): one view, or a turntable of `turntable` views 360/n degrees
-    apart (NAME_000.png ...). Each file is written atomically. Returns the paths written."""
+    apart (NAME_000.png ...). Each file is written atomically. Returns the paths written.
+    A PrepError that names no file (the renderer's: a size the GPU cannot render) is
+    raised again naming `path`."""
     scene = load_gltf(path)
     n = max(int(turntable), 1)
     targets = turntable_paths(out_png, n)
@@ -105,6 +107,11 @@ def preview_file(path, out_png, size=(800, 600), *, turntable: int = 0, env=None
             raise PrepError(f"directory {str(target.parent)!r} does not exist", path=str(target))
     frames = _frames(scene, size, n_views=n, up=up, azimuth_deg=azimuth_deg, elevation_deg=elevation_deg,
                      env=env, lights=None, samples=samples, exposure=exposure, alpha=alpha)
-    for target, img in zip(targets, frames):
-        write_atomically(target, [encode_png_rgb(img)], what="preview image")
+    try:
+        for target, img in zip(targets, frames):
+            write_atomically(target, [encode_png_rgb(img)], what="preview image")
+    except PrepError as err:
+        if err.path is None:
+            raise PrepError(err.reason, path=str(path)) from None
+        raise
     return targets

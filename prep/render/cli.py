@@ -2,8 +2,9 @@
 
 In:  argparse subparsers (`register`), then parsed arguments (the handlers).
 Out: PNG files (preview) or a window (view); exit code 0, or 2 with one line
-     `prep: error: FILE: problem` on stderr for bad input (missing, corrupt or non-glTF
-     file, bad --size / --turntable / --env), as prep.errors documents.
+     `prep: error: FILE: problem` on stderr for bad input (missing, corrupt, inconsistent or
+     non-glTF file, bad --size / --turntable / --env, a size over what the OpenGL context can
+     render), as prep.errors documents.
 """
 
 from __future__ import annotations
@@ -12,17 +13,19 @@ import argparse
 import re
 import sys
 
+from prep.cli_parser import Parser
 from prep.errors import EXIT_OK, EXIT_USAGE, PrepError
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """'WxH' -> (w, h), each 1..16384 pixels."""
+    """'WxH' -> (w, h), each at least 1 pixel. The upper limit is the OpenGL context's
+    (`prep.render.renderer.max_image_side`), checked when the renderer starts."""
     m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text or "")
     if not m:
         raise argparse.ArgumentTypeError(f"--size must be WxH in pixels, e.g. 1280x1024, got {text!r}")
     w, h = int(m.group(1)), int(m.group(2))
-    if not (1 <= w <= 16384 and 1 <= h <= 16384):
-        raise argparse.ArgumentTypeError(f"--size {w}x{h}: each side must be 1..16384 pixels")
+    if not (w >= 1 and h >= 1):
+        raise argparse.ArgumentTypeError(f"--size {w}x{h}: each side must be at least 1 pixel")
     return w, h
 
 
@@ -93,11 +96,9 @@ def run_view(args) -> int:
 
 
 def main(argv=None) -> int:
-    """Standalone entry (`python -m prep.render.cli preview ...`) until prep's CLI calls register."""
-    from prep.cli import _Parser
-
-    parser = _Parser(prog="prep")
-    register(parser.add_subparsers(dest="command", parser_class=_Parser, required=True))
+    """Standalone entry (`python -m prep.render.cli preview ...`); prep's CLI calls register."""
+    parser = Parser(prog="prep")
+    register(parser.add_subparsers(dest="command", parser_class=Parser, required=True))
     args = parser.parse_args(argv)
     return args.func(args)
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-MAX_LIGHTS = 8  # surface.glsl's MAX_LIGHTS
+MAX_LIGHTS = 8  # the shaders' too: renderer.shader_source #defines MAX_LIGHTS from this
 
 
 @dataclass(frozen=True)

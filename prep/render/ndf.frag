@@ -13,23 +13,27 @@ uniform vec3 u_ambient;       // k_a
 uniform vec3 u_diffuse;       // k_d
 uniform vec3 u_specular;      // k_s
 
+struct Pixel {
+    float NoV;                // >= MIN_NOV
+};
+
+// One light (lightloop.glsl): the diffuse term always, the specular lobe where H exists.
+void shadeLight(inout vec3 Lo, Surface s, Pixel px, LightSample l) {
+    Lo += u_diffuse / PI * l.Li * l.NoL;
+    if (!l.hasH) return;                 // L = -V: no half vector (and no reflection)
+    float NoH = dot(s.N, l.H);
+    float VoH = clamp(dot(s.V, l.H), MIN_VOH, 1.0);
+    float D = D_ndfTexture(u_ndf, u_ndf_scale, dot(l.H, s.T), dot(l.H, s.B), NoH);
+    Lo += ndfSpecular(u_specular, u_f0, l.Li, D, NoH, px.NoV, l.NoL, VoH);
+}
+
+#include "lightloop.glsl"
+
 void main() {
     Surface s = surface();
-    float NoV = max(dot(s.N, s.V), MIN_NOV);
+    Pixel px;
+    px.NoV = max(dot(s.N, s.V), MIN_NOV);
     vec3 Lo = u_ambient;
-    for (int i = 0; i < u_num_lights; ++i) {
-        vec3 L, Li;
-        if (!lightAt(i, s.P, L, Li)) continue;
-        float NoL = dot(s.N, L);
-        if (NoL <= 0.0) continue;            // below the horizon: skipped before H is formed
-        Lo += u_diffuse / PI * Li * NoL;
-        vec3 h = L + s.V;
-        if (dot(h, h) < 1e-12) continue;     // L = -V: no half vector (and no reflection)
-        vec3 H = normalize(h);
-        float NoH = dot(s.N, H);
-        float VoH = clamp(dot(s.V, H), MIN_VOH, 1.0);
-        float D = D_ndfTexture(u_ndf, u_ndf_scale, dot(H, s.T), dot(H, s.B), NoH);
-        Lo += ndfSpecular(u_specular, u_f0, Li, D, NoH, NoV, NoL, VoH);
-    }
+    lightLoop(s, px, Lo);
     o_color = vec4(Lo, 1.0);
 }

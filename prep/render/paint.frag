@@ -28,29 +28,34 @@ uniform float u_peel_scale;
 uniform samplerCube u_env;          // linear radiance
 uniform float u_env_scale;
 
+struct Pixel {
+    vec3 Nf;                  // flake normal
+    float fade;               // flake distance attenuation
+};
+
+// One light (lightloop.glsl): base + Blinn + flake, all indexed by H, so nothing for L = -V.
+void shadeLight(inout vec3 sum, Surface s, Pixel px, LightSample l) {
+    if (!l.hasH) return;                 // L = -V: no half vector
+    float NoH = dot(s.N, l.H);
+    vec3 base = u_base_mode == 0 ? paintBase(u_base_lut, l.NoL, NoH)
+              : (u_base_mode == 1 ? u_base_color : v_color.rgb) * l.NoL;
+    vec3 c = base + blinnSpecular(u_specular_color, NoH, u_specular_exponent);
+    if (dot(px.Nf, l.L) > 0.0) c += flakeSpecular(u_flake_color, dot(px.Nf, l.H), u_flake_exponent, px.fade);
+    sum += c * l.Li;
+}
+
+#include "lightloop.glsl"
+
 void main() {
     Surface s = surface();
     vec3 Nc = u_has_peel ? perturbNormal(s, u_peel_map, v_uv * u_peel_tiling, u_peel_scale) : s.N;
-    vec3 Nf = u_has_flakes ? perturbNormal(s, u_flake_map, v_uv * u_flake_tiling, u_flake_scale) : s.N;
-    float fade = flakeFade(length(u_eye - s.P), u_flake_fade_start, u_flake_fade_end);
+    Pixel px;
+    px.Nf = u_has_flakes ? perturbNormal(s, u_flake_map, v_uv * u_flake_tiling, u_flake_scale) : s.N;
+    px.fade = flakeFade(length(u_eye - s.P), u_flake_fade_start, u_flake_fade_end);
     float F = F_schlickScalar(u_clearcoat_f0, dot(Nc, s.V));   // max(N_c.V, 0) inside
 
     vec3 sum = vec3(0.0);
-    for (int i = 0; i < u_num_lights; ++i) {
-        vec3 L, Li;
-        if (!lightAt(i, s.P, L, Li)) continue;
-        float NoL = dot(s.N, L);
-        if (NoL <= 0.0) continue;            // below the horizon: skipped before H is formed
-        vec3 h = L + s.V;
-        if (dot(h, h) < 1e-12) continue;     // L = -V: no half vector
-        vec3 H = normalize(h);
-        float NoH = dot(s.N, H);
-        vec3 base = u_base_mode == 0 ? paintBase(u_base_lut, NoL, NoH)
-                  : (u_base_mode == 1 ? u_base_color : v_color.rgb) * NoL;
-        vec3 c = base + blinnSpecular(u_specular_color, NoH, u_specular_exponent);
-        if (dot(Nf, L) > 0.0) c += flakeSpecular(u_flake_color, dot(Nf, H), u_flake_exponent, fade);
-        sum += c * Li;
-    }
+    lightLoop(s, px, sum);
     vec3 Lo = (1.0 - F) * sum + F * clearcoatReflection(u_env, Nc, s.V, u_env_scale);
     o_color = vec4(Lo, 1.0);
 }

@@ -33,37 +33,47 @@ float V_smithGGX(float NoV, float NoL, float a) {
     return 0.5 / max(gv + gl, 1e-8);     // both terms vanish only at grazing N.V = N.L = 0
 }
 
+struct Pixel {
+    vec3 diffuse;             // base (1 - metallic) / pi
+    vec3 f0;
+    vec3 Ta;                  // anisotropy axes in the tangent plane
+    vec3 Ba;
+    float at;                 // alpha along Ta
+    float a;                  // alpha = roughness^2 (along Ba, and for Smith)
+    float NoV;                // >= MIN_NOV
+};
+
+// One light (lightloop.glsl): Lambert plus GGX, nothing where L = -V.
+void shadeLight(inout vec3 Lo, Surface s, Pixel px, LightSample l) {
+    if (!l.hasH) return;
+    float NoH = max(dot(s.N, l.H), 0.0);
+    float VoH = clamp(dot(s.V, l.H), MIN_VOH, 1.0);
+    float D = D_ggxAniso(NoH, dot(px.Ta, l.H), dot(px.Ba, l.H), px.at, px.a);
+    vec3 spec = D * V_smithGGX(px.NoV, l.NoL, px.a) * F_schlick(px.f0, VoH);
+    Lo += (px.diffuse + spec) * l.Li * l.NoL;
+}
+
+#include "lightloop.glsl"
+
 void main() {
     Surface s = surface();
     vec4 base = u_base_color * (u_has_base_tex ? texture(u_base_tex, v_uv) : vec4(1.0));
     float rough = clamp(u_roughness, 0.03, 1.0);   // alpha -> 0 makes D a delta: undefined in float
-    float a = rough * rough;
-    float at = mix(a, 1.0, u_anisotropy * u_anisotropy);
-    vec3 Ta = s.T * u_aniso_dir.x + s.B * u_aniso_dir.y;
-    vec3 Ba = cross(s.N, Ta);
-    vec3 f0 = mix(vec3(0.04), base.rgb, u_metallic);
-    vec3 diffuse = base.rgb * (1.0 - u_metallic) / PI;
-    float NoV = max(dot(s.N, s.V), MIN_NOV);
-    float Fc = u_clearcoat * F_schlickScalar(0.04, NoV);
+    Pixel px;
+    px.a = rough * rough;
+    px.at = mix(px.a, 1.0, u_anisotropy * u_anisotropy);
+    px.Ta = s.T * u_aniso_dir.x + s.B * u_aniso_dir.y;
+    px.Ba = cross(s.N, px.Ta);
+    px.f0 = mix(vec3(0.04), base.rgb, u_metallic);
+    px.diffuse = base.rgb * (1.0 - u_metallic) / PI;
+    px.NoV = max(dot(s.N, s.V), MIN_NOV);
+    float Fc = u_clearcoat * F_schlickScalar(0.04, px.NoV);
 
     vec3 Lo = vec3(0.0);
-    for (int i = 0; i < u_num_lights; ++i) {
-        vec3 L, Li;
-        if (!lightAt(i, s.P, L, Li)) continue;
-        float NoL = dot(s.N, L);
-        if (NoL <= 0.0) continue;
-        vec3 h = L + s.V;
-        if (dot(h, h) < 1e-12) continue;
-        vec3 H = normalize(h);
-        float NoH = max(dot(s.N, H), 0.0);
-        float VoH = clamp(dot(s.V, H), MIN_VOH, 1.0);
-        float D = D_ggxAniso(NoH, dot(Ta, H), dot(Ba, H), at, a);
-        vec3 spec = D * V_smithGGX(NoV, NoL, a) * F_schlick(f0, VoH);
-        Lo += (diffuse + spec) * Li * NoL;
-    }
+    lightLoop(s, px, Lo);
     vec3 R = reflect(-s.V, s.N);
-    vec3 envSpec = textureLod(u_env, R, rough * u_env_max_lod).rgb * F_schlick(f0, NoV);
-    vec3 envDiff = textureLod(u_env, s.N, u_env_max_lod).rgb * diffuse * PI;
+    vec3 envSpec = textureLod(u_env, R, rough * u_env_max_lod).rgb * F_schlick(px.f0, px.NoV);
+    vec3 envDiff = textureLod(u_env, s.N, u_env_max_lod).rgb * px.diffuse * PI;
     Lo += u_env_scale * (envSpec + envDiff);
     vec3 coat = u_env_scale * textureLod(u_env, R, u_clearcoat_roughness * u_env_max_lod).rgb;
     Lo = Lo * (1.0 - Fc) + Fc * coat;

@@ -17,11 +17,20 @@ single-sample float texture; (4) tone map into RGBA8. Draw calls: one per materi
 is batched by material on load), or one per part with `batched=False` (the benchmark's
 comparison).
 
+Shader sources: each program is mesh.vert (or fullscreen.vert) plus a fragment shader;
+`shader_source` puts the #version line and the #defines first (MAX_LIGHTS always, from
+`prep.render.lights.MAX_LIGHTS`), brdf.glsl and surface.glsl before the material shaders,
+and expands `#include "FILE"` lines (lightloop.glsl, the one light loop of the ndf, paint and
+pbr shaders). Uniforms are written by name; a name the program's source does not declare is
+a renderer bug: `strict=True` (the tests) raises for it, otherwise it is skipped, as are
+declared uniforms the compiler dropped because the shader never reads them.
+
 OpenGL 3.3 core; headless through EGL unless the caller passes a context (a window).
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -37,7 +46,13 @@ from prep.render.scene import Material, RenderScene
 SHADER_DIR = Path(__file__).parent
 _MODELS = ("ndf", "paint", "pbr")
 _UNIT_LUT, _UNIT_FLAKE, _UNIT_PEEL, _UNIT_ENV, _UNIT_BASE = 0, 1, 2, 3, 4
+# The texture unit of every sampler uniform any program declares.
+_SAMPLER_UNITS = {"u_ndf": _UNIT_LUT, "u_base_lut": _UNIT_LUT, "u_flake_map": _UNIT_FLAKE,
+                  "u_peel_map": _UNIT_PEEL, "u_env": _UNIT_ENV, "u_base_tex": _UNIT_BASE}
 _GL_TEXTURE_CUBE_MAP_SEAMLESS = 0x884F
+_INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([\w.]+)"[ \t]*$', re.MULTILINE)
+_UNIFORM = re.compile(r"\buniform\s+\w+\s+(\w+)\s*(?:\[[^\]]*\])?\s*;")
+_COMMENT = re.compile(r"//[^\n]*|/\*.*?\*/", re.DOTALL)
 
 
 def create_context(backend: str = "egl"):
@@ -53,16 +68,30 @@ def create_context(backend: str = "egl"):
 
 
 def shader_source(frag: str, *, defines: tuple[str, ...] = (), with_surface: bool = True) -> str:
-    """GLSL 330 source: version line, defines, brdf.glsl and surface.glsl, then `frag`."""
-    parts = ["#version 330 core\n"] + [f"#define {d}\n" for d in defines]
+    """GLSL 330 source: version line, MAX_LIGHTS and `defines`, brdf.glsl and surface.glsl,
+    then `frag` with its `#include "FILE"` lines (files beside it) expanded."""
+    parts = ["#version 330 core\n"] + [f"#define {d}\n" for d in (f"MAX_LIGHTS {lightmod.MAX_LIGHTS}",) + defines]
     if with_surface:
         parts += [(SHADER_DIR / "brdf.glsl").read_text(), (SHADER_DIR / "surface.glsl").read_text()]
-    parts.append((SHADER_DIR / frag).read_text())
+    parts.append(_INCLUDE.sub(lambda m: (SHADER_DIR / m.group(1)).read_text(), (SHADER_DIR / frag).read_text()))
     return "\n".join(parts)
 
 
 def _vertex_source() -> str:
     return "#version 330 core\n" + (SHADER_DIR / "mesh.vert").read_text()
+
+
+def declared_uniforms(*sources: str) -> frozenset[str]:
+    """Names of the uniforms the GLSL `sources` declare (arrays by their name alone), comments
+    ignored: what a renderer may write, whether or not the compiler kept them."""
+    return frozenset(m.group(1) for src in sources for m in _UNIFORM.finditer(_COMMENT.sub(" ", src)))
+
+
+def max_image_side(ctx) -> int:
+    """The largest width or height in pixels this context renders: the least of its
+    renderbuffer, texture and viewport limits."""
+    info = ctx.info
+    return int(min(info["GL_MAX_RENDERBUFFER_SIZE"], info["GL_MAX_TEXTURE_SIZE"], *info["GL_MAX_VIEWPORT_DIMS"]))
 
 
 @dataclass(eq=False)
@@ -76,25 +105,6 @@ def _color_mask(fbo, on: bool) -> None:
     """Colour writes on or off for every attachment (moderngl wants one mask per attachment)."""
     n = len(fbo.color_attachments)
     fbo.color_mask = (on,) * 4 if n == 1 else tuple([(on,) * 4] * n)
-
-
-def _set(prog, name, value):
-    """Set a uniform if the compiler kept it (unused uniforms are optimised away)."""
-    try:
-        u = prog[name]
-    except KeyError:
-        return
-    u.value = value
-
-
-def _write(prog, name, array: np.ndarray):
-    try:
-        u = prog[name]
-    except KeyError:
-        return
-    # The compiler may shorten an array to the elements the shader reads.
-    n = getattr(u, "array_length", len(array)) or 1
-    u.write(np.ascontiguousarray(array[:n], dtype=np.float32).tobytes())
 
 
 class GpuScene:
@@ -163,17 +173,27 @@ class Renderer:
     doubleSided (for files that leave open shells single-sided); False, the default, keeps
     each material's own flag, as glTF says: prep marks its open surfaces doubleSided, and a
     closed solid's back faces never show (where they do, they shade with a normal facing
-    away, N.V < 0, the case the numerical guards exist for).
+    away, N.V < 0, the case the numerical guards exist for); strict: writing a uniform that
+    the program's source does not declare raises AssertionError instead of being skipped,
+    and `written` records, per program, the uniforms written (the tests' check that renderer
+    and shaders agree).
+
+    A size over the context's limit (`max_image_side`) or one whose render targets the
+    driver cannot allocate raises PrepError, here and in `resize`.
     """
 
     def __init__(self, size=(800, 600), *, samples: int = 4, ctx=None, debug_geometry: bool = False,
-                 filtering: str = "trilinear", anisotropy: float | None = None, two_sided: bool = False):
+                 filtering: str = "trilinear", anisotropy: float | None = None, two_sided: bool = False,
+                 strict: bool = False):
         import moderngl
 
         self.moderngl = moderngl
         self.ctx = ctx if ctx is not None else create_context()
         self.owns_ctx = ctx is None
         self.debug_geometry = debug_geometry
+        self.strict = strict
+        self.written: dict[str, set[str]] = {}
+        self.max_side = max_image_side(self.ctx)
         assert not (debug_geometry and samples), "debug_geometry reads single-sample targets"
         assert filtering in ("trilinear", "bilinear"), filtering
         self.filtering = filtering
@@ -184,27 +204,22 @@ class Renderer:
         self.ctx.enable_direct(_GL_TEXTURE_CUBE_MAP_SEAMLESS)  # no seams between cube faces
         defines = ("PREP_DEBUG_GEOMETRY",) if debug_geometry else ()
         vs = _vertex_source()
+        sources = {model: (vs, shader_source(f"{model}.frag", defines=defines)) for model in _MODELS}
+        sources["depth"] = (vs, shader_source("depth.frag", with_surface=False))
+        sources["diffuse"] = (vs, shader_source("diffuse.frag", with_surface=False))
+        sources["tonemap"] = ("#version 330 core\n" + (SHADER_DIR / "fullscreen.vert").read_text(),
+                              "#version 330 core\n" + (SHADER_DIR / "tonemap.frag").read_text())
         self.programs = {}
+        self.declared = {key: declared_uniforms(*src) for key, src in sources.items()}
         try:
-            for model in _MODELS:
-                self.programs[model] = self.ctx.program(vertex_shader=vs,
-                                                        fragment_shader=shader_source(f"{model}.frag", defines=defines))
-            self.programs["depth"] = self.ctx.program(vertex_shader=vs, fragment_shader=shader_source(
-                "depth.frag", with_surface=False))
-            self.programs["diffuse"] = self.ctx.program(vertex_shader=vs, fragment_shader=shader_source(
-                "diffuse.frag", with_surface=False))
-            self.programs["tonemap"] = self.ctx.program(
-                vertex_shader="#version 330 core\n" + (SHADER_DIR / "fullscreen.vert").read_text(),
-                fragment_shader="#version 330 core\n" + (SHADER_DIR / "tonemap.frag").read_text())
+            for key, (v, f) in sources.items():
+                self.programs[key] = self.ctx.program(vertex_shader=v, fragment_shader=f)
         except self.moderngl.Error as e:  # a driver without GLSL 3.30, or a shader bug
             raise PrepError(f"shader compilation failed: {' '.join(str(e).split())[:300]}") from None
-        for p in self.programs.values():
-            _set(p, "u_ndf", _UNIT_LUT)
-            _set(p, "u_base_lut", _UNIT_LUT)
-            _set(p, "u_flake_map", _UNIT_FLAKE)
-            _set(p, "u_peel_map", _UNIT_PEEL)
-            _set(p, "u_env", _UNIT_ENV)
-            _set(p, "u_base_tex", _UNIT_BASE)
+        for key in self.programs:
+            for name, unit in _SAMPLER_UNITS.items():
+                if name in self.declared[key]:
+                    self._set(key, name, unit)
         self.fullscreen = self.ctx.vertex_array(self.programs["tonemap"], [])
         # 1x1 stand-ins so that every sampler has a complete texture of its type bound.
         self.dummy2d = self.ctx.texture((1, 1), 4, np.array([0.5, 0.5, 1.0, 1.0], np.float32).tobytes(), dtype="f4")
@@ -212,7 +227,46 @@ class Renderer:
         self.env_max_lod = 0.0
         self.set_environment(envmod.studio())
         self.size = None
-        self.resize(size)
+        self._targets = []
+        try:
+            self.resize(size)
+        except PrepError:
+            self.release()
+            raise
+
+    # --- uniforms --------------------------------------------------------------------------
+
+    def _uniform(self, key: str, name: str):
+        """Program `key`'s uniform `name`, or None where the compiler dropped it (declared
+        but never read). An undeclared name: AssertionError when strict, else None."""
+        if name not in self.declared[key]:
+            if self.strict:
+                raise AssertionError(f"the renderer writes uniform {name!r}, which the {key} program "
+                                     "does not declare")
+            return None
+        if self.strict:
+            self.written.setdefault(key, set()).add(name)
+        try:
+            return self.programs[key][name]
+        except KeyError:
+            return None
+
+    def _set(self, key: str, name: str, value) -> None:
+        u = self._uniform(key, name)
+        if u is not None:
+            u.value = value
+
+    def _write(self, key: str, name: str, data) -> None:
+        """Write `data` (bytes, or an array of float32 elements) into uniform `name`."""
+        u = self._uniform(key, name)
+        if u is None:
+            return
+        if isinstance(data, bytes):
+            u.write(data)
+            return
+        # The compiler may shorten an array to the elements the shader reads.
+        n = getattr(u, "array_length", len(data)) or 1
+        u.write(np.ascontiguousarray(data[:n], dtype=np.float32).tobytes())
 
     # --- resources -------------------------------------------------------------------------
 
@@ -250,37 +304,62 @@ class Renderer:
         self.env_max_lod = float(np.log2(s))
 
     def resize(self, size):
+        """Render targets of `size` (w, h) pixels; PrepError for a size the context cannot
+        render (over `max_side`, or targets the driver cannot allocate)."""
         w, h = int(size[0]), int(size[1])
         if self.size == (w, h):
             return
-        if self.size is not None:
-            for o in self._targets:
-                o.release()
+        if not (1 <= w <= self.max_side and 1 <= h <= self.max_side):
+            raise PrepError(f"image size {w}x{h} is over this OpenGL's limit of {self.max_side} pixels "
+                            f"a side ({self.ctx.info.get('GL_RENDERER', 'unknown renderer')})")
+        for o in self._targets:
+            o.release()
+        self._targets = []
+        self.size = None
         ctx = self.ctx
-        self.size = (w, h)
+        # In creation order: what exists when an allocation fails is released. Every target is
+        # attached to a framebuffer, and moderngl checks each for completeness, which is where a
+        # failed allocation shows (glGetError is no help: moderngl's rebinding of a released
+        # framebuffer leaves GL_INVALID_OPERATION pending in ordinary use).
         targets = []
-        if self.samples:
-            color = ctx.renderbuffer((w, h), 4, samples=self.samples, dtype="f4")
-            depth = ctx.depth_renderbuffer((w, h), samples=self.samples)
-            self.scene_fbo = ctx.framebuffer([color], depth)
-            self.resolved = ctx.texture((w, h), 4, dtype="f4")
-            self.resolve_fbo = ctx.framebuffer([self.resolved])
-            targets += [color, depth, self.scene_fbo, self.resolved, self.resolve_fbo]
-        else:
-            self.resolved = ctx.texture((w, h), 4, dtype="f4")
-            attachments = [self.resolved]
-            if self.debug_geometry:
-                self.debug_textures = [ctx.texture((w, h), 4, dtype="f4") for _ in range(4)]
-                attachments += self.debug_textures
-                targets += self.debug_textures
-            depth = ctx.depth_renderbuffer((w, h))
-            self.scene_fbo = ctx.framebuffer(attachments, depth)
-            self.resolve_fbo = None
-            targets += [depth, self.scene_fbo, self.resolved]
-        self.resolved.filter = (self.moderngl.NEAREST, self.moderngl.NEAREST)
-        self.out_tex = ctx.texture((w, h), 4)
-        self.out_fbo = ctx.framebuffer([self.out_tex])
-        self._targets = targets + [self.out_tex, self.out_fbo]
+        try:
+            if self.samples:
+                targets.append(ctx.renderbuffer((w, h), 4, samples=self.samples, dtype="f4"))
+                targets.append(ctx.depth_renderbuffer((w, h), samples=self.samples))
+                self.scene_fbo = ctx.framebuffer([targets[0]], targets[1])
+                targets.append(self.scene_fbo)
+                self.resolved = ctx.texture((w, h), 4, dtype="f4")
+                targets.append(self.resolved)
+                self.resolve_fbo = ctx.framebuffer([self.resolved])
+                targets.append(self.resolve_fbo)
+            else:
+                self.resolved = ctx.texture((w, h), 4, dtype="f4")
+                targets.append(self.resolved)
+                attachments = [self.resolved]
+                if self.debug_geometry:
+                    self.debug_textures = [ctx.texture((w, h), 4, dtype="f4") for _ in range(4)]
+                    attachments += self.debug_textures
+                    targets += self.debug_textures
+                targets.append(ctx.depth_renderbuffer((w, h)))
+                self.scene_fbo = ctx.framebuffer(attachments, targets[-1])
+                targets.append(self.scene_fbo)
+                self.resolve_fbo = None
+            self.resolved.filter = (self.moderngl.NEAREST, self.moderngl.NEAREST)
+            self.out_tex = ctx.texture((w, h), 4)
+            targets.append(self.out_tex)
+            self.out_fbo = ctx.framebuffer([self.out_tex])
+            targets.append(self.out_fbo)
+        except self.moderngl.Error as e:
+            for o in targets:
+                o.release()
+            samples = f"{self.samples}x MSAA " if self.samples else ""
+            gib = w * h * 16 * max(self.samples, 1) / 2**30
+            raise PrepError(f"cannot allocate render targets of {w}x{h} pixels ({samples}RGBA32F, "
+                            f"{gib:.1f} GiB for the colour alone): {' '.join(str(e).split())[:120]}; "
+                            f"this OpenGL allows {self.max_side} pixels a side and may have less memory: "
+                            "render smaller or with fewer samples") from None
+        self.size = (w, h)
+        self._targets = targets
 
     def upload(self, scene: RenderScene) -> GpuScene:
         return GpuScene(self, scene)
@@ -293,43 +372,44 @@ class Renderer:
 
     # --- drawing ---------------------------------------------------------------------------
 
-    def _bind_material(self, prog, m: Material, textures: dict):
+    def _bind_material(self, key: str, m: Material, textures: dict):
         if m.model == "ndf":
-            _set(prog, "u_ndf_scale", float(m.ndf_scale))
-            _set(prog, "u_f0", tuple(m.f0))
-            _set(prog, "u_ambient", tuple(m.ambient))
-            _set(prog, "u_diffuse", tuple(m.diffuse))
-            _set(prog, "u_specular", tuple(m.specular))
+            self._set(key, "u_ndf_scale", float(m.ndf_scale))
+            self._set(key, "u_f0", tuple(m.f0))
+            self._set(key, "u_ambient", tuple(m.ambient))
+            self._set(key, "u_diffuse", tuple(m.diffuse))
+            self._set(key, "u_specular", tuple(m.specular))
         elif m.model == "paint":
             mode = 0 if m.base_lut is not None else (2 if m.use_vertex_color else 1)
-            _set(prog, "u_base_mode", mode)
-            _set(prog, "u_base_color", tuple(m.base_color))
-            _set(prog, "u_specular_color", tuple(m.specular_color))
-            _set(prog, "u_specular_exponent", float(m.specular_exponent))
-            _set(prog, "u_has_flakes", m.flake_map is not None)
-            _set(prog, "u_flake_tiling", float(m.flake_tiling))
-            _set(prog, "u_flake_scale", float(m.flake_scale))
-            _set(prog, "u_flake_color", tuple(m.flake_color))
-            _set(prog, "u_flake_exponent", float(m.flake_exponent))
-            _set(prog, "u_flake_fade_start", float(m.flake_fade_start))
-            _set(prog, "u_flake_fade_end", float(m.flake_fade_end))
-            _set(prog, "u_clearcoat_f0", float(m.clearcoat_f0))
-            _set(prog, "u_has_peel", m.peel_map is not None)
-            _set(prog, "u_peel_tiling", float(m.peel_tiling))
-            _set(prog, "u_peel_scale", float(m.peel_scale))
-            _set(prog, "u_env_scale", float(m.env_scale))
+            self._set(key, "u_base_mode", mode)
+            self._set(key, "u_base_color", tuple(m.base_color))
+            self._set(key, "u_specular_color", tuple(m.specular_color))
+            self._set(key, "u_specular_exponent", float(m.specular_exponent))
+            self._set(key, "u_has_flakes", m.flake_map is not None)
+            self._set(key, "u_flake_tiling", float(m.flake_tiling))
+            self._set(key, "u_flake_scale", float(m.flake_scale))
+            self._set(key, "u_flake_color", tuple(m.flake_color))
+            self._set(key, "u_flake_exponent", float(m.flake_exponent))
+            self._set(key, "u_flake_fade_start", float(m.flake_fade_start))
+            self._set(key, "u_flake_fade_end", float(m.flake_fade_end))
+            self._set(key, "u_clearcoat_f0", float(m.clearcoat_f0))
+            self._set(key, "u_has_peel", m.peel_map is not None)
+            self._set(key, "u_peel_tiling", float(m.peel_tiling))
+            self._set(key, "u_peel_scale", float(m.peel_scale))
+            self._set(key, "u_env_scale", float(m.env_scale))
         else:
-            _set(prog, "u_base_color", tuple(m.base_color_factor))
-            _set(prog, "u_has_base_tex", m.base_tex is not None)
-            _set(prog, "u_metallic", float(m.metallic))
-            _set(prog, "u_roughness", float(m.roughness))
-            _set(prog, "u_anisotropy", float(np.clip(m.anisotropy, 0.0, 1.0)))
-            _set(prog, "u_aniso_dir", (float(np.cos(m.anisotropy_rotation)), float(np.sin(m.anisotropy_rotation))))
-            _set(prog, "u_clearcoat", float(np.clip(m.clearcoat, 0.0, 1.0)))
-            _set(prog, "u_clearcoat_roughness", float(m.clearcoat_roughness))
-            _set(prog, "u_env_scale", 1.0)
-            _set(prog, "u_env_max_lod", self.env_max_lod)
-        _set(prog, "u_double_sided", bool(m.double_sided or self.two_sided))
+            self._set(key, "u_base_color", tuple(m.base_color_factor))
+            self._set(key, "u_has_base_tex", m.base_tex is not None)
+            self._set(key, "u_metallic", float(m.metallic))
+            self._set(key, "u_roughness", float(m.roughness))
+            self._set(key, "u_anisotropy", float(np.clip(m.anisotropy, 0.0, 1.0)))
+            self._set(key, "u_aniso_dir", (float(np.cos(m.anisotropy_rotation)),
+                                           float(np.sin(m.anisotropy_rotation))))
+            self._set(key, "u_clearcoat", float(np.clip(m.clearcoat, 0.0, 1.0)))
+            self._set(key, "u_clearcoat_roughness", float(m.clearcoat_roughness))
+            self._set(key, "u_env_scale", 1.0)
+            self._set(key, "u_env_max_lod", self.env_max_lod)
+        self._set(key, "u_double_sided", bool(m.double_sided or self.two_sided))
         for unit in (_UNIT_LUT, _UNIT_FLAKE, _UNIT_PEEL, _UNIT_BASE):
             textures.get(unit, self.dummy2d).use(unit)
 
@@ -356,8 +436,7 @@ class Renderer:
             return [(0, len(b.indices))] if batched else list(b.parts)
 
         if depth_prepass:
-            prog = self.programs["depth"]
-            prog["u_view_proj"].write(vp)
+            self._write("depth", "u_view_proj", vp)
             _color_mask(self.scene_fbo, False)
             for b, _, vaos, _ in gpu.batches:
                 for first, count in ranges(b):
@@ -367,16 +446,15 @@ class Renderer:
         for b, mat, vaos, textures in gpu.batches:
             key = shader or mat.model
             assert key in ("diffuse", mat.model), "shader override: diffuse only"
-            prog = self.programs[key]
-            prog["u_view_proj"].write(vp)
-            _set(prog, "u_eye", tuple(float(x) for x in camera.eye))
-            _set(prog, "u_num_lights", n)
-            _write(prog, "u_light_vec", lvec)
-            _write(prog, "u_light_radiance", lrad)
-            if key != "diffuse":
-                self._bind_material(prog, mat, textures)
+            self._write(key, "u_view_proj", vp)
+            self._write(key, "u_light_vec", lvec)
+            if key != "diffuse":  # the benchmark's one-line shader reads the first light's direction only
+                self._set(key, "u_eye", tuple(float(x) for x in camera.eye))
+                self._set(key, "u_num_lights", n)
+                self._write(key, "u_light_radiance", lrad)
+                self._bind_material(key, mat, textures)
                 if mat.model == "paint" and mat.base_lut is None and b.colors is not None:
-                    _set(prog, "u_base_mode", 2)  # no LUT: COLOR_0 beats the constant
+                    self._set(key, "u_base_mode", 2)  # no LUT: COLOR_0 beats the constant
             for first, count in ranges(b):
                 vaos[key].render(mgl.TRIANGLES, vertices=count, first=first)
         self.scene_fbo.depth_mask = True
@@ -387,10 +465,9 @@ class Renderer:
             self.ctx.copy_framebuffer(self.resolve_fbo, self.scene_fbo)
         self.out_fbo.use()
         self.ctx.disable(self.moderngl.DEPTH_TEST)
-        prog = self.programs["tonemap"]
-        prog["u_image"].value = 0
-        _set(prog, "u_exposure", float(exposure))
-        _set(prog, "u_background", tuple(float(x) for x in background))
+        self._set("tonemap", "u_image", 0)
+        self._set("tonemap", "u_exposure", float(exposure))
+        self._set("tonemap", "u_background", tuple(float(x) for x in background))
         self.resolved.use(0)
         self.fullscreen.render(self.moderngl.TRIANGLES, vertices=3)
 

@@ -2,11 +2,10 @@
 // inputs, the lights, the tangent frame with its fallbacks, and the outputs.
 //
 // In:  world-space position (m), normal, glTF TANGENT (xyz, w = handedness), TEXCOORD_0,
-//      COLOR_0 from mesh.vert; the lights as uniforms.
+//      COLOR_0 from mesh.vert; the lights as uniforms, at most MAX_LIGHTS (a #define that
+//      renderer.shader_source sets from prep.render.lights.MAX_LIGHTS, the one value).
 // Out: o_color = linear radiance; with PREP_DEBUG_GEOMETRY also the raw interpolated
 //      inputs (attachments 1..4) so that tests evaluate the reference on the same vectors.
-
-#define MAX_LIGHTS 8
 
 in vec3 v_position;
 in vec3 v_normal;
@@ -67,6 +66,16 @@ Surface surface() {
 #endif
     return s;
 }
+
+// One light as lightloop.glsl hands it to a shader: L unit direction to the light, Li its
+// radiance at P, NoL = N.L > 0, and H = normalize(L + V) where hasH (false for L = -V).
+struct LightSample {
+    vec3 L;
+    vec3 Li;
+    float NoL;
+    bool hasH;
+    vec3 H;
+};
 
 // Direction to light i and its radiance at P. False for a point light at P itself (no
 // direction: skipped rather than normalising a zero vector).

@@ -1,0 +1,563 @@
+"""Read a glTF 2.0 file into plain data, checked before anything draws or computes with it.
+
+In:  a path: .glb, or .gltf whose buffers and images are base64 `data:` URIs or files beside
+     it. Relative URIs are percent-decoded (prep's writer percent-encodes the .bin name, so
+     `wheel rim.gltf` refers to `wheel%20rim.bin`).
+Out: `Gltf`: the JSON document as parsed, the buffers (bytes), and the accessor arrays that
+     mesh primitives use, decoded: (count, components), float32 for FLOAT and for normalized
+     integer accessors (value / type max, at least -1), else the stored integer type;
+     read-only. `image_bytes` gives an image's encoded bytes, `node_matrix` a node's local
+     transform and `mesh_instances` the default scene's meshes with their world matrices.
+Units: as stored: glTF's metres and radians. Matrices are (4, 4) float64 for column vectors
+     (world = parent @ local).
+
+Checked, each failure a one-line `PrepError` "FILE: JSON.path: problem" (for example
+`x.glb: meshes[0].primitives[0].attributes.POSITION: accessor 7 does not exist`):
+  * the container: GLB header and chunks, JSON syntax, asset.version 2.x;
+  * the fields prep's renderer reads have glTF's JSON types (integers, finite numbers,
+    arrays of the stated length), required fields are present, and every index names an
+    object that exists;
+  * buffers hold their byteLength, buffer views lie inside their buffers, accessors inside
+    their views;
+  * mesh attributes and indices have a component type and type glTF allows for them, all
+    attributes of a primitive one count, POSITION only finite values, indices below the
+    vertex count;
+  * materials: core factors, the clearcoat and anisotropy numbers, and the keys of
+    `PREP_materials_shading` by the types `prep.gltf.codes` gives them;
+  * the node tree has no cycles.
+Not read, so not checked: animations, skins, cameras, morph targets; sparse accessors are
+refused where a mesh uses one.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import unquote
+
+import numpy as np
+
+from prep.errors import PrepError
+from prep.gltf import codes
+
+# What each attribute may hold (glTF 2.0, 3.7.2.1): component types, normalized integers
+# allowed, accessor types. Attributes prep's renderer does not read are only counted.
+_FLOATS = frozenset({codes.FLOAT})
+_UNORMS = frozenset({codes.UNSIGNED_BYTE, codes.UNSIGNED_SHORT})
+_ATTRIBUTES = {
+    "POSITION": (_FLOATS, frozenset(), ("VEC3",)),
+    "NORMAL": (_FLOATS, frozenset(), ("VEC3",)),
+    "TANGENT": (_FLOATS, frozenset(), ("VEC4",)),
+    "TEXCOORD_0": (_FLOATS, _UNORMS, ("VEC2",)),
+    "COLOR_0": (_FLOATS, _UNORMS, ("VEC3", "VEC4")),
+}
+_INDEX_TYPES = frozenset({codes.UNSIGNED_BYTE, codes.UNSIGNED_SHORT, codes.UNSIGNED_INT})
+
+
+@dataclass(frozen=True, eq=False)
+class Gltf:
+    """One file, read and checked.
+
+    path: the file; document: its JSON; buffers: one bytes per `buffers` entry; accessors:
+    accessor index -> decoded array, for every accessor a mesh primitive uses."""
+
+    path: Path
+    document: dict
+    buffers: tuple
+    accessors: dict
+
+    def fail(self, where: str, problem: str):
+        raise PrepError(f"{where}: {problem}", path=str(self.path))
+
+    def image_bytes(self, image: int) -> bytes:
+        """The encoded bytes (PNG, JPEG) of `images[image]`, from its buffer view or URI."""
+        img = self.document["images"][image]
+        where = f"images[{image}]"
+        if "bufferView" in img:
+            view = self.document["bufferViews"][img["bufferView"]]
+            off = view.get("byteOffset", 0)
+            return self.buffers[view["buffer"]][off: off + view["byteLength"]]
+        return _uri_bytes(self.path, img["uri"], f"{where}.uri")
+
+
+def read_gltf(path) -> Gltf:
+    """Read and check `path` (.glb or .gltf); see the module docstring for what is checked."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise PrepError("file not found", path=str(path)) from None
+    except OSError as e:
+        raise PrepError(f"cannot read: {e.strerror or e}", path=str(path)) from None
+    if data[:4] == b"glTF":
+        document, bin_chunk = _glb(data, str(path))
+    else:
+        try:
+            document = json.loads(data.decode("utf-8"))
+        except (UnicodeDecodeError, json.JSONDecodeError):
+            raise PrepError("not a glTF file (neither GLB nor glTF JSON)", path=str(path)) from None
+        bin_chunk = None
+    asset = document.get("asset") if isinstance(document, dict) else None
+    if not isinstance(asset, dict) or not str(asset.get("version", "")).startswith("2"):
+        raise PrepError("not a glTF 2.0 file (asset.version is not 2.x)", path=str(path))
+    c = _Checker(path, document)
+    buffers = tuple(c.buffer(i, b, bin_chunk) for i, b in enumerate(c.array("buffers")))
+    c.buffer_lengths = [len(b) for b in buffers]
+    for i, view in enumerate(c.array("bufferViews")):
+        c.buffer_view(i, view)
+    for i, acc in enumerate(c.array("accessors")):
+        c.accessor(i, acc)
+    for i, img in enumerate(c.array("images")):
+        c.image(i, img)
+    for i, tex in enumerate(c.array("textures")):
+        c.texture(i, tex)
+    for i, mat in enumerate(c.array("materials")):
+        c.material(i, mat)
+    c.array("samplers")
+    accessors: dict[int, np.ndarray] = {}
+    for i, mesh in enumerate(c.array("meshes")):
+        c.mesh(i, mesh, buffers, accessors)
+    for i, node in enumerate(c.array("nodes")):
+        c.node(i, node)
+    c.node_tree()
+    for i, scene in enumerate(c.array("scenes")):
+        c.index_list(scene, "nodes", f"scenes[{i}]", "nodes", "node")
+    c.index(document, "scene", "", "scenes", "scene")
+    return Gltf(path=path, document=document, buffers=buffers, accessors=accessors)
+
+
+def node_matrix(node: dict) -> np.ndarray:
+    """(4, 4) float64 local transform of a (checked) node: `matrix`, else T @ R @ S."""
+    if "matrix" in node:
+        return np.asarray(node["matrix"], dtype=np.float64).reshape(4, 4).T  # column-major in JSON
+    t = np.asarray(node.get("translation", (0, 0, 0)), dtype=np.float64)
+    x, y, z, w = (float(c) for c in node.get("rotation", (0, 0, 0, 1)))
+    q = math.sqrt(x * x + y * y + z * z + w * w) or 1.0  # glTF asks for unit; tolerate others
+    x, y, z, w = x / q, y / q, z / q, w / q
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    s = np.asarray(node.get("scale", (1, 1, 1)), dtype=np.float64)
+    m = np.eye(4)
+    m[:3, :3] = r * s[None, :]
+    m[:3, 3] = t
+    return m
+
+
+def mesh_instances(g: Gltf) -> list[tuple[int, int, np.ndarray]]:
+    """(node index, mesh index, world matrix (4, 4)) for every node with a mesh in the
+    default scene (`scene`, else scenes[0]; without scenes, every node that is no node's
+    child), depth first in preorder, children in their order. A node reached along two
+    paths is listed twice."""
+    j = g.document
+    nodes = j.get("nodes", [])
+    scenes = j.get("scenes", [])
+    if scenes:
+        roots = scenes[j.get("scene", 0)].get("nodes", [])
+    else:
+        children = {c for n in nodes for c in n.get("children", [])}
+        roots = [i for i in range(len(nodes)) if i not in children]
+    out = []
+    stack = [(r, np.eye(4)) for r in reversed(roots)]
+    while stack:
+        ni, parent = stack.pop()
+        n = nodes[ni]
+        world = parent @ node_matrix(n)
+        if "mesh" in n:
+            out.append((ni, n["mesh"], world))
+        for c in reversed(n.get("children", [])):
+            stack.append((c, world))
+    return out
+
+
+# --------------------------------------------------------------------------- container
+
+
+def _glb(data: bytes, file: str) -> tuple[object, bytes | None]:
+    """(the JSON document, the BIN chunk or None) of GLB bytes."""
+    def fail(msg):
+        raise PrepError(msg, path=file)
+
+    if len(data) < 20:
+        fail("truncated GLB (shorter than its header)")
+    _, version, length = struct.unpack_from("<III", data, 0)
+    if version != codes.GLB_VERSION:
+        fail(f"GLB version {version}, only 2 is supported")
+    if length > len(data):
+        fail(f"truncated GLB: header says {length} bytes, file has {len(data)}")
+    off, doc, bin_chunk = 12, None, None
+    while off + 8 <= length:
+        clen, ctype = struct.unpack_from("<II", data, off)
+        chunk = data[off + 8: off + 8 + clen]
+        if len(chunk) < clen:
+            fail("truncated GLB chunk")
+        if ctype == codes.CHUNK_JSON and doc is None:
+            try:
+                doc = json.loads(chunk.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as e:
+                fail(f"corrupt GLB JSON chunk ({e.__class__.__name__})")
+        elif ctype == codes.CHUNK_BIN and bin_chunk is None:
+            bin_chunk = chunk
+        off += 8 + clen + (-clen % 4)
+    if doc is None:
+        fail("GLB has no JSON chunk")
+    return doc, bin_chunk
+
+
+def _uri_bytes(path: Path, uri: str, where: str) -> bytes:
+    """The bytes a buffer or image URI names: base64 data, or a file relative to `path`."""
+    if uri.startswith("data:"):
+        head, sep, payload = uri.partition(",")
+        if not sep or not head.endswith(";base64"):
+            raise PrepError(f"{where}: a data: URI must be base64 (data:...;base64,...)", path=str(path))
+        try:
+            return base64.b64decode(payload)
+        except ValueError:
+            raise PrepError(f"{where}: bad base64 in the data: URI", path=str(path)) from None
+    target = path.parent / unquote(uri)
+    if not target.exists() and (path.parent / uri).exists():
+        target = path.parent / uri  # a writer that did not percent-encode a literal '%'
+    try:
+        return target.read_bytes()
+    except OSError as e:
+        raise PrepError(f"{where}: cannot read {str(target)!r} ({e.strerror or e})", path=str(path)) from None
+
+
+# --------------------------------------------------------------------------- checks
+
+
+def _what(v) -> str:
+    """How a JSON value is named in a message."""
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return f"the number {v}"
+    if isinstance(v, str):
+        return f"the string {v[:40]!r}"
+    return "an array" if isinstance(v, list) else "an object"
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    # json.loads accepts NaN and Infinity; glTF (JSON) has neither.
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+class _Checker:
+    """The checks of one document; every failure names the JSON path."""
+
+    def __init__(self, path: Path, doc: dict):
+        self.path = path
+        self.doc = doc
+        self.buffer_lengths: list[int] = []
+
+    def fail(self, where: str, problem: str):
+        raise PrepError(f"{where}: {problem}", path=str(self.path))
+
+    # --- fields
+
+    def array(self, name: str) -> list:
+        """The top-level array `name` ([] when absent), each element an object."""
+        v = self.doc.get(name, [])
+        if not isinstance(v, list):
+            self.fail(name, f"expected an array, got {_what(v)}")
+        for i, item in enumerate(v):
+            if not isinstance(item, dict):
+                self.fail(f"{name}[{i}]", f"expected an object, got {_what(item)}")
+        return v
+
+    def field(self, obj: dict, key: str, where: str, kind: str, *, required: bool = False, n: int = 0):
+        """obj[key] checked against `kind` ("int": integer >= 0, "number": finite, "bool",
+        "str", "object", "numbers": an array of `n` finite numbers), or None when absent."""
+        at = f"{where}.{key}" if where else key
+        if key not in obj:
+            if required:
+                self.fail(at, "required field is missing")
+            return None
+        v = obj[key]
+        if kind == "int":
+            ok, want = _is_int(v) and v >= 0, "an integer >= 0"
+        elif kind == "number":
+            ok, want = _is_number(v), "a finite number"
+        elif kind == "bool":
+            ok, want = isinstance(v, bool), "true or false"
+        elif kind == "str":
+            ok, want = isinstance(v, str), "a string"
+        elif kind == "object":
+            ok, want = isinstance(v, dict), "an object"
+        else:
+            assert kind == "numbers", kind
+            ok = isinstance(v, list) and len(v) == n and all(_is_number(x) for x in v)
+            want = f"an array of {n} finite numbers"
+        if not ok:
+            self.fail(at, f"expected {want}, got {_what(v)}")
+        return v
+
+    def index(self, obj: dict, key: str, where: str, array: str, what: str, *,
+              required: bool = False) -> int | None:
+        """obj[key] as an index into the top-level `array` whose elements are `what`s."""
+        i = self.field(obj, key, where, "int", required=required)
+        if i is not None and i >= len(self.doc.get(array, [])):
+            self.fail(f"{where}.{key}" if where else key, f"{what} {i} does not exist")
+        return i
+
+    def index_list(self, obj: dict, key: str, where: str, array: str, what: str) -> list:
+        """obj[key] as an array of indices into the top-level `array` ([] when absent)."""
+        v = obj.get(key, [])
+        if not isinstance(v, list):
+            self.fail(f"{where}.{key}", f"expected an array of indices, got {_what(v)}")
+        n = len(self.doc.get(array, []))
+        for k, x in enumerate(v):
+            if not (_is_int(x) and x >= 0):
+                self.fail(f"{where}.{key}[{k}]", f"expected an integer >= 0, got {_what(x)}")
+            if x >= n:
+                self.fail(f"{where}.{key}[{k}]", f"{what} {x} does not exist")
+        return v
+
+    # --- buffers, views, accessors
+
+    def buffer(self, i: int, b: dict, bin_chunk: bytes | None) -> bytes:
+        where = f"buffers[{i}]"
+        length = self.field(b, "byteLength", where, "int", required=True)
+        uri = self.field(b, "uri", where, "str")
+        if uri is None:
+            if bin_chunk is None:
+                self.fail(where, "no uri, and no GLB binary chunk to refer to")
+            data = bin_chunk
+        else:
+            data = _uri_bytes(self.path, uri, f"{where}.uri")
+        if len(data) < length:
+            self.fail(where, f"holds {len(data)} bytes, byteLength says {length} (truncated file?)")
+        return data
+
+    def buffer_view(self, i: int, v: dict) -> None:
+        where = f"bufferViews[{i}]"
+        buf = self.index(v, "buffer", where, "buffers", "buffer", required=True)
+        length = self.field(v, "byteLength", where, "int", required=True)
+        off = self.field(v, "byteOffset", where, "int") or 0
+        stride = self.field(v, "byteStride", where, "int")
+        if stride is not None and not (4 <= stride <= 252 and stride % 4 == 0):
+            self.fail(f"{where}.byteStride", f"{stride} is not a multiple of 4 in 4..252")
+        if off + length > self.buffer_lengths[buf]:
+            self.fail(where, f"bytes {off}..{off + length} run past the end of buffer {buf} "
+                             f"({self.buffer_lengths[buf]} bytes; truncated file?)")
+
+    def accessor(self, i: int, a: dict) -> None:
+        where = f"accessors[{i}]"
+        ctype = self.field(a, "componentType", where, "int", required=True)
+        if ctype not in codes.COMPONENT_DTYPES:
+            self.fail(f"{where}.componentType", f"{ctype} is not a glTF component type "
+                      f"({', '.join(map(str, codes.COMPONENT_DTYPES))})")
+        typ = self.field(a, "type", where, "str", required=True)
+        if typ not in codes.TYPE_WIDTHS:
+            self.fail(f"{where}.type", f"{typ!r} is not a glTF accessor type ({', '.join(codes.TYPE_WIDTHS)})")
+        count = self.field(a, "count", where, "int", required=True)
+        self.field(a, "normalized", where, "bool")
+        self.field(a, "sparse", where, "object")
+        vi = self.index(a, "bufferView", where, "bufferViews", "bufferView")
+        off = self.field(a, "byteOffset", where, "int") or 0
+        if vi is None or not count:
+            return
+        view = self.doc["bufferViews"][vi]
+        item = codes.COMPONENT_DTYPES[ctype].itemsize * codes.TYPE_WIDTHS[typ]
+        stride = view.get("byteStride") or item
+        need = off + stride * (count - 1) + item
+        if need > view["byteLength"]:
+            self.fail(where, f"{count} x {typ} from byteOffset {off} need {need} bytes, bufferView {vi} "
+                             f"has {view['byteLength']} (truncated file?)")
+
+    def decode(self, ai: int, buffers: tuple) -> np.ndarray:
+        """Accessor `ai` (already checked) as a read-only (count, width) array."""
+        a = self.doc["accessors"][ai]
+        dtype = codes.COMPONENT_DTYPES[a["componentType"]]
+        width = codes.TYPE_WIDTHS[a["type"]]
+        count = a["count"]
+        if "sparse" in a:
+            self.fail(f"accessors[{ai}]", "sparse accessors are not supported")
+        if "bufferView" not in a:
+            out = np.zeros((count, width), dtype)  # glTF: an accessor without a view is zeros
+        else:
+            view = self.doc["bufferViews"][a["bufferView"]]
+            buf = buffers[view["buffer"]]
+            off = view.get("byteOffset", 0) + a.get("byteOffset", 0)
+            item = dtype.itemsize * width
+            stride = view.get("byteStride") or item
+            need = off + stride * (count - 1) + item if count else off
+            raw = (np.frombuffer(buf, dtype=np.uint8, count=need - off, offset=off) if count
+                   else np.zeros(0, np.uint8))
+            if stride == item:
+                out = raw.view(dtype).reshape(count, width)
+            else:
+                rows = np.lib.stride_tricks.as_strided(raw, shape=(count, item), strides=(stride, 1))
+                out = rows.copy().view(dtype).reshape(count, width)
+            if a.get("normalized") and dtype.kind in "iu":
+                top = float(np.iinfo(dtype).max)
+                out = np.maximum(out.astype(np.float32) / top, -1.0)
+        out.flags.writeable = False
+        return out
+
+    # --- images, textures, materials
+
+    def image(self, i: int, img: dict) -> None:
+        where = f"images[{i}]"
+        self.index(img, "bufferView", where, "bufferViews", "bufferView")
+        self.field(img, "uri", where, "str")
+        self.field(img, "mimeType", where, "str")
+        if "bufferView" not in img and "uri" not in img:
+            self.fail(where, "has neither bufferView nor uri")
+
+    def texture(self, i: int, t: dict) -> None:
+        self.index(t, "source", f"textures[{i}]", "images", "image")
+        self.index(t, "sampler", f"textures[{i}]", "samplers", "sampler")
+
+    def texture_info(self, obj: dict, key: str, where: str, *, normal: bool = False) -> None:
+        info = self.field(obj, key, where, "object")
+        if info is None:
+            return
+        at = f"{where}.{key}"
+        ti = self.index(info, "index", at, "textures", "texture", required=True)
+        if "source" not in self.doc["textures"][ti]:
+            self.fail(f"{at}.index", f"texture {ti} has no source image")
+        self.field(info, "texCoord", at, "int")
+        if normal:
+            self.field(info, "scale", at, "number")
+
+    def material(self, i: int, m: dict) -> None:
+        where = f"materials[{i}]"
+        self.field(m, "name", where, "str")
+        self.field(m, "doubleSided", where, "bool")
+        pbr = self.field(m, "pbrMetallicRoughness", where, "object")
+        if pbr is not None:
+            at = f"{where}.pbrMetallicRoughness"
+            self.field(pbr, "baseColorFactor", at, "numbers", n=4)
+            self.field(pbr, "metallicFactor", at, "number")
+            self.field(pbr, "roughnessFactor", at, "number")
+            self.texture_info(pbr, "baseColorTexture", at)
+        ext = self.field(m, "extensions", where, "object") or {}
+        at = f"{where}.extensions"
+        for name, keys in ((codes.KHR_MATERIALS_ANISOTROPY, ("anisotropyStrength", "anisotropyRotation")),
+                           (codes.KHR_MATERIALS_CLEARCOAT, ("clearcoatFactor", "clearcoatRoughnessFactor"))):
+            block = self.field(ext, name, at, "object")
+            for key in keys if block is not None else ():
+                self.field(block, key, f"{at}.{name}", "number")
+        prep = self.field(ext, codes.PREP_MATERIALS_SHADING, at, "object")
+        if prep is None:
+            return
+        at = f"{at}.{codes.PREP_MATERIALS_SHADING}"
+        model = self.field(prep, "model", at, "str", required=True)
+        if model not in codes.SHADING_MODELS:
+            return  # a model of a later prep: the renderer falls back to the core material
+        block = self.field(prep, model, at, "object", required=True)
+        at = f"{at}.{model}"
+        for key, spec in codes.SHADING_MODELS[model].items():
+            if spec.kind == "rgb":
+                self.field(block, key, at, "numbers", n=3)
+            elif spec.kind == "number":
+                self.field(block, key, at, "number")
+            else:
+                self.texture_info(block, key, at, normal=spec.kind == "normalTexture")
+
+    # --- meshes, nodes
+
+    def mesh(self, i: int, mesh: dict, buffers: tuple, arrays: dict) -> None:
+        where = f"meshes[{i}]"
+        prims = mesh.get("primitives")
+        if prims is None:
+            self.fail(f"{where}.primitives", "required field is missing")
+        if not isinstance(prims, list) or not prims:
+            self.fail(f"{where}.primitives", f"expected a non-empty array, got {_what(prims)}")
+        for k, prim in enumerate(prims):
+            at = f"{where}.primitives[{k}]"
+            if not isinstance(prim, dict):
+                self.fail(at, f"expected an object, got {_what(prim)}")
+            self.primitive(prim, at, buffers, arrays)
+
+    def primitive(self, prim: dict, where: str, buffers: tuple, arrays: dict) -> None:
+        mode = self.field(prim, "mode", where, "int")
+        if mode is not None and mode > codes.MAX_MODE:
+            self.fail(f"{where}.mode", f"{mode} is not a glTF primitive mode (0..{codes.MAX_MODE})")
+        self.index(prim, "material", where, "materials", "material")
+        attrs = self.field(prim, "attributes", where, "object", required=True)
+        counts = {}
+        for name in attrs:
+            at = f"{where}.attributes.{name}"
+            ai = self.index(attrs, name, f"{where}.attributes", "accessors", "accessor")
+            acc = self.doc["accessors"][ai]
+            if name in _ATTRIBUTES:
+                floats, unorms, types = _ATTRIBUTES[name]
+                ctype = acc["componentType"]
+                if not (ctype in floats or (ctype in unorms and acc.get("normalized"))):
+                    allowed = "FLOAT" + (", or normalized UNSIGNED_BYTE / UNSIGNED_SHORT" if unorms else "")
+                    norm = " (not normalized)" if ctype in unorms else ""
+                    self.fail(at, f"accessor {ai} is {codes.COMPONENT_NAMES[ctype]}{norm}; "
+                                  f"{name} must be {allowed}")
+                if acc["type"] not in types:
+                    self.fail(at, f"accessor {ai} is {acc['type']}; {name} must be {' or '.join(types)}")
+                if ai not in arrays:
+                    arrays[ai] = self.decode(ai, buffers)
+            counts[name] = (ai, acc["count"])
+        if "POSITION" in counts:
+            pa, n = counts["POSITION"]
+            for name, (ai, count) in counts.items():
+                if count != n:
+                    self.fail(f"{where}.attributes.{name}",
+                              f"accessor {ai} has {count} elements, POSITION (accessor {pa}) has {n}")
+            pos = arrays[pa]
+            finite = np.isfinite(pos).all(axis=1)
+            if not finite.all():
+                self.fail(f"{where}.attributes.POSITION",
+                          f"accessor {pa} holds NaN or infinite values (vertex {int(np.argmin(finite))})")
+        ii = self.index(prim, "indices", where, "accessors", "accessor")
+        if ii is None:
+            return
+        at = f"{where}.indices"
+        acc = self.doc["accessors"][ii]
+        if acc["componentType"] not in _INDEX_TYPES or acc["type"] != "SCALAR" or acc.get("normalized"):
+            norm = " normalized" if acc.get("normalized") else ""
+            self.fail(at, f"accessor {ii} is{norm} {acc['type']} {codes.COMPONENT_NAMES[acc['componentType']]}; "
+                          "indices must be SCALAR UNSIGNED_BYTE / UNSIGNED_SHORT / UNSIGNED_INT")
+        if ii not in arrays:
+            arrays[ii] = self.decode(ii, buffers)
+        idx = arrays[ii]
+        if "POSITION" in counts and len(idx) and int(idx.max()) >= counts["POSITION"][1]:
+            self.fail(at, f"accessor {ii}: index {int(idx.max())} out of range "
+                          f"({counts['POSITION'][1]} vertices)")
+
+    def node(self, i: int, n: dict) -> None:
+        where = f"nodes[{i}]"
+        self.index(n, "mesh", where, "meshes", "mesh")
+        self.index_list(n, "children", where, "nodes", "node")
+        for key, size in (("matrix", 16), ("translation", 3), ("rotation", 4), ("scale", 3)):
+            self.field(n, key, where, "numbers", n=size)
+
+    def node_tree(self) -> None:
+        """No node is its own ancestor (iterative colouring: deep trees need no recursion)."""
+        nodes = self.doc.get("nodes", [])
+        state = [0] * len(nodes)  # 0 unseen, 1 on the current path, 2 done
+        for start in range(len(nodes)):
+            if state[start]:
+                continue
+            state[start] = 1
+            stack = [(start, iter(enumerate(nodes[start].get("children", []))))]
+            while stack:
+                ni, children = stack[-1]
+                for k, c in children:
+                    if state[c] == 1:
+                        self.fail(f"nodes[{ni}].children[{k}]",
+                                  f"node {c} is an ancestor of node {ni} (the node tree has a cycle)")
+                    if state[c] == 0:
+                        state[c] = 1
+                        stack.append((c, iter(enumerate(nodes[c].get("children", [])))))
+                        break
+                else:
+                    state[ni] = 2
+                    stack.pop()
