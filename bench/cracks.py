@@ -17,7 +17,6 @@ each face meshed by BRepMesh on its own and vertices merged only where they coin
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 import tempfile
@@ -44,8 +43,8 @@ def main() -> int:
     files.append(ROOT / "sample_cad" / "patches.igs")
     if not (CORPUS / SUBSET[0]).is_file():
         print(f"note: {CORPUS} not found; measuring the sample only", file=sys.stderr)
-    prep = Settings(chord_tolerance_mm=args.tolerance, jobs=args.jobs)
-    plain = dataclasses.replace(prep, sew=False, weld=False)
+    prep = Settings.from_options(chord_tolerance_mm=args.tolerance, jobs=args.jobs)
+    plain = prep.with_options(sew=False, weld=False)
     runs = {}
     for name, settings in (("plain", plain), ("prep", prep)):
         with tempfile.TemporaryDirectory() as out:

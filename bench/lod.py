@@ -1,6 +1,6 @@
 """Levels of detail from prep's full-resolution meshes: three simplifiers side by side.
 
-In:  full-resolution meshes from prep (`prep.jobs.batch.convert_file`, guarantee on, chord
+In:  full-resolution meshes from prep (`prep.pipeline`'s stages, guarantee on, chord
      tolerance --tolerance, default 0.2 mm) of the rim and the body of
      sample_cad/wheel_assembly.step, sample_cad/body_panel.step (an open shell) and, when
      ../shared/cad_corpus is there, gmsh/917_fusee.stp and occt/trj7_k1-al-214.stp (an
@@ -41,7 +41,6 @@ import argparse
 import json
 import math
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -65,39 +64,24 @@ MESHES = [("wheel rim", ROOT / "sample_cad/wheel_assembly.step", "rim"),
 
 def full_meshes(path: Path, tol: float) -> dict:
     """{prototype name: (positions (n, 3) mm, triangles (m, 3), texcoord (n, 2))}: prep's
-    healed full-resolution mesh of every prototype, with surface UVs (prep.mesh.uv)."""
-    import prep.jobs.batch as batch
+    healed full-resolution mesh of every prototype (prep.pipeline's stages, as the batch
+    runs them), with surface UVs (prep.mesh.uv)."""
+    from prep import pipeline
     from prep.config.settings import Settings
     from prep.kernel.surface import FaceSurfaces
     from prep.mesh.uv import UVSettings, texcoords
 
-    got = []
-    orig = batch._mesh_prototype
-
-    def capture(sew_info, ps, *rest, **kw):  # convert_file reaches it as a module attribute
-        part, mesh = orig(sew_info, ps, *rest, **kw)
-        got.append((sew_info["proto"], part))
-        return part, mesh
-
-    batch._mesh_prototype = capture
-    try:
-        with tempfile.TemporaryDirectory() as tmp:
-            try:
-                settings = Settings(chord_tolerance_mm=tol, material="plain")
-            except Exception:  # a prep without material presets
-                settings = Settings(chord_tolerance_mm=tol)
-            entry = batch.convert_file(str(path), str(Path(tmp) / "x.glb"), settings)
-    finally:
-        batch._mesh_prototype = orig
-    if entry["status"] != "ok":
-        raise RuntimeError(entry["error"])
+    settings = Settings.from_options(chord_tolerance_mm=tol, material="plain")
+    read = pipeline.read_model(str(path), settings)
     out = {}
-    for proto, part in got:
-        p2, _ = texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface"))
+    for k, (proto, ps) in enumerate(zip(read.model.prototypes, read.part_settings)):
+        sewn = pipeline.sew_prototype(proto, ps, read.model.max_edge_tolerance_mm)
+        part = pipeline.mesh_and_heal(sewn, ps, pipeline.face_presets(sewn.proto, read.names[k], ps)).part
+        p2, _ = texcoords(part, FaceSurfaces(sewn.proto.faces), UVSettings(mode="surface"))
         # Writable copies: prep's Part arrays are frozen, and fast-simplification's binding
         # refuses read-only arrays.
-        out[proto.name] = (np.array(p2.positions, dtype=np.float64), np.array(p2.triangles, dtype=np.int64),
-                           np.array(p2.texcoord, dtype=np.float64))
+        out[sewn.proto.name] = (np.array(p2.positions, dtype=np.float64), np.array(p2.triangles, dtype=np.int64),
+                                np.array(p2.texcoord, dtype=np.float64))
     return out
 
 

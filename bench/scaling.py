@@ -12,7 +12,6 @@ Units: seconds.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import platform
 import sys
@@ -49,7 +48,8 @@ def outputs(out: Path) -> dict[str, bytes]:
 def main() -> int:
     tol = float(sys.argv[1]) if len(sys.argv) > 1 else 0.2
     files = inputs()
-    base = Settings(chord_tolerance_mm=tol, material="plain", preview_images=False, report_html=False)
+    base = Settings.from_options(chord_tolerance_mm=tol, material="plain", preview_images=False,
+                                 report_html=False)
     rows, outs = [], {}
     with tempfile.TemporaryDirectory(prefix="prep-scaling-") as tmp:
         runs = [("local, 1 worker", dict(jobs=1, cache=False)), ("local, 2 workers", dict(jobs=2, cache=False)),
@@ -57,10 +57,10 @@ def main() -> int:
                 ("first run with the cache", dict(jobs=2, cache=True)),
                 ("rerun, nothing changed", dict(jobs=2, cache=True))]
         for label, kw in runs:
-            s = dataclasses.replace(base, **kw)
+            s = base.with_options(**kw)
             out = Path(tmp) / ("cached" if kw.get("cache") else label.replace(" ", "_").replace(",", ""))
             t0 = time.perf_counter()
-            report = run_batch(files, out, s, jobs=s.jobs)
+            report = run_batch(files, out, s, jobs=s.jobs.jobs)
             seconds = time.perf_counter() - t0
             outs[label] = outputs(out)
             rows.append({"run": label, "seconds": seconds, "ok": report["totals"]["ok"],

@@ -12,13 +12,13 @@ Units: mm for tolerances, deviations and lengths; seconds; bytes; triangles as d
 Run: .venv/bin/python bench/tradeoff.py [--tolerance MM ...] [--max-triangles N] [--quick]
 
 What is measured, per file and requested tolerance t:
-  * prep: `prep.jobs.batch.convert_file` (the batch's own per-file path, in a worker process
-    like the batch's, guarantee mode on, no texture material: cascadio writes no UVs or
-    tangents either). Its report gives triangles, bytes per attribute, seconds per stage
-    (read, sew, mesh, measure, weld, write) and its own measured deviation. Stages the report
-    folds together are timed here by wrapping prep's stage functions in the worker (no
-    change to prep): "heal" (degenerate removal, T-junction zipping, hole filling) and
-    "weld" (vertex welding, `prep.mesh.heal._weld`) inside `prep.mesh.heal.heal_mesh`; "uv" and
+  * prep: the batch's own per-file path (`prep.pipeline`'s stage functions, called one by
+    one in a worker process like the batch's, guarantee mode on, no texture material:
+    cascadio writes no UVs or tangents either). Its typed report gives triangles, bytes per
+    attribute, seconds per stage (read, sew, mesh, measure, weld, write) and its own
+    measured deviation. The healing stage's time is split, outside the end-to-end time,
+    into "weld" (`prep.mesh.heal.weld` run alone on each unhealed mesh: vertex welding) and
+    "heal" (the rest: degenerate removal, T-junction zipping, hole filling); "uv" and
     "tangents" by running prep's stages for a brushed-metal material (`prep.mesh.uv.texcoords`
     in surface mode, `prep.mesh.tangents.with_tangents` along the exact surface's u) on the
     very parts prep wrote, and writing that textured GLB to get the TEXCOORD_0 / TANGENT
@@ -85,77 +85,65 @@ ATTRS = ("POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices")
 # =========================================================================== workers
 
 def _prep_job(source: str, tol: float, out_dir: str) -> dict:
-    """Convert one file with prep at chord tolerance `tol` (runs in a worker process)."""
-    import prep.jobs.batch as batch
-    import prep.gltf.write as gltf
-    import prep.mesh.tangents as tangents
-    import prep.mesh.heal as weld
+    """Convert one file with prep at chord tolerance `tol` (runs in a worker process):
+    prep's stage functions called one by one, as `prep.pipeline.convert_scene` calls them,
+    then the measurements its report cannot give, outside the end-to-end time."""
+    from prep import pipeline
     from prep.config.settings import Settings
+    from prep.gltf.write import write_glb
+    from prep.kernel.surface import FaceSurfaces
+    from prep.mesh.heal import weld
+    from prep.mesh.tangents import with_tangents
+    from prep.mesh.uv import UVSettings, texcoords
 
-    # Timers around the stage functions convert_file reaches through module attributes
-    # (it imports them at call time, so replacing the attribute is enough); prep itself is
-    # untouched. They only add up time and keep what passes through.
-    seen = {"weld": 0.0, "mesh_calls": [], "scene": None}
-
-    def timed(fn, key):
-        def wrapper(*a, **k):
-            t0 = time.perf_counter()
-            try:
-                return fn(*a, **k)
-            finally:
-                seen[key] += time.perf_counter() - t0
-        return wrapper
-
-    orig = {"_weld": weld._weld, "_mesh_prototype": batch._mesh_prototype, "write_glb": gltf.write_glb}
-    weld._weld = timed(orig["_weld"], "weld")
-
-    def mesh_prototype(sew_info, ps, *rest, **kw):
-        part, mesh = orig["_mesh_prototype"](sew_info, ps, *rest, **kw)
-        seen["mesh_calls"].append((sew_info["proto"], part, ps))
-        return part, mesh
-
-    def write_glb(scene, path, **kw):
-        seen["scene"] = scene
-        return orig["write_glb"](scene, path, **kw)
-
-    batch._mesh_prototype = mesh_prototype
-    gltf.write_glb = write_glb
+    out = os.path.join(out_dir, f"prep_{tol:g}.glb")
+    # "plain" replaces the material rules (which give rims and bodies textured presets by
+    # name): the untextured output is what cascadio writes.
+    settings = Settings.from_options(chord_tolerance_mm=tol, angle_deg=ANGLE_DEG, material="plain")
+    t0 = time.perf_counter()
     try:
-        out = os.path.join(out_dir, f"prep_{tol:g}.glb")
-        try:
-            # "plain" replaces the material rules (which give rims and bodies textured
-            # presets by name): the untextured output is what cascadio writes.
-            settings = Settings(chord_tolerance_mm=tol, angle_deg=ANGLE_DEG, material="plain")
-        except Exception:  # a prep without material presets
-            settings = Settings(chord_tolerance_mm=tol, angle_deg=ANGLE_DEG)
-        entry = batch.convert_file(source, out, settings)
-        extra = {"weld": seen["weld"], "uv": 0.0, "tangents": 0.0, "textured_bytes": None,
-                 "textured_write": 0.0}
-        if entry["status"] == "ok":
-            # The textured variant, on the parts just written: surface UVs and exact
-            # surface-u tangents (the brushed-metal stages). xatlas, the paint's UVs, is
-            # left out: its cost is bounded per part by uv_max_seconds and in the README.
-            from prep.kernel.surface import FaceSurfaces
-            from prep.mesh.uv import UVSettings, texcoords
-
-            textured = []
-            for proto, part, ps in seen["mesh_calls"]:
-                t0 = time.perf_counter()
-                p2, _ = texcoords(part, FaceSurfaces(proto.faces), UVSettings(mode="surface", mm_per_repeat=ps.mm_per_repeat))
-                t1 = time.perf_counter()
-                p2 = tangents.with_tangents(p2, "surface_u", FaceSurfaces(proto.faces))
-                t2 = time.perf_counter()
-                extra["uv"] += t1 - t0
-                extra["tangents"] += t2 - t1
-                textured.append(p2)
-            scene = dataclasses.replace(seen["scene"], parts=tuple(textured))
-            t0 = time.perf_counter()
-            extra["textured_bytes"] = orig["write_glb"](scene, os.path.join(out_dir, "textured.glb"))
-            extra["textured_write"] = time.perf_counter() - t0
-        return {"entry": entry, "extra": extra, "glb": out if entry["status"] == "ok" else None}
-    finally:
-        weld._weld = orig["_weld"]
-        batch._mesh_prototype, gltf.write_glb = orig["_mesh_prototype"], orig["write_glb"]
+        read = pipeline.read_model(source, settings)
+        t_s = time.perf_counter()
+        sewn = [pipeline.sew_prototype(proto, ps, read.model.max_edge_tolerance_mm)
+                for proto, ps in zip(read.model.prototypes, read.part_settings)]
+        t_sew = time.perf_counter() - t_s
+        meshed, unhealed = [], []
+        for k, (s, ps) in enumerate(zip(sewn, read.part_settings)):
+            presets = pipeline.face_presets(s.proto, read.names[k], ps)
+            part, mesh = pipeline.mesh_part(s, ps)
+            unhealed.append(part)
+            part, healing = pipeline.heal_part(part, s, ps, mesh)
+            part, uv = pipeline.surface_data(part, s.proto, ps, presets)
+            meshed.append(pipeline.MeshedPrototype(name=s.proto.name, part=part, presets=tuple(presets),
+                                                   mesh=mesh, healing=healing, uv=uv))
+        scene, report = pipeline.assemble_scene(read, settings, meshed, sew_seconds=t_sew)
+        report = pipeline.write_output(scene, report, out, "glb")
+        entry = dataclasses.replace(report, seconds=time.perf_counter() - t0).to_dict()
+    except Exception as err:  # bad data or a prep bug: a failed row, and the sweep goes on
+        return {"entry": {"status": "failed", "error": f"{type(err).__name__}: {err}"}, "extra": None, "glb": None}
+    # Vertex welding alone, on each unhealed mesh: the part of the healing stage's time
+    # ("weld" in the report) that is welding; the rest is "heal".
+    weld_seconds = sum(weld(p, tolerance_mm=s.tolerance_mm, crease_deg=ps.healing.crease_deg)[1].seconds
+                       for p, s, ps in zip(unhealed, sewn, read.part_settings) if ps.healing.weld)
+    extra = {"weld": weld_seconds, "uv": 0.0, "tangents": 0.0, "textured_bytes": None, "textured_write": 0.0}
+    # The textured variant, on the parts just written: surface UVs and exact surface-u
+    # tangents (the brushed-metal stages). xatlas, the paint's UVs, is left out: its cost
+    # is bounded per part by uv_max_seconds and in the README.
+    textured = []
+    for s, m, ps in zip(sewn, meshed, read.part_settings):
+        t1 = time.perf_counter()
+        surfaces = FaceSurfaces(s.proto.faces)
+        p2, _ = texcoords(m.part, surfaces, UVSettings(mode="surface", mm_per_repeat=ps.uv.mm_per_repeat))
+        t2 = time.perf_counter()
+        p2 = with_tangents(p2, "surface_u", surfaces)
+        extra["uv"] += t2 - t1
+        extra["tangents"] += time.perf_counter() - t2
+        textured.append(p2)
+    t1 = time.perf_counter()
+    extra["textured_bytes"] = write_glb(dataclasses.replace(scene, parts=tuple(textured)),
+                                        os.path.join(out_dir, "textured.glb"))
+    extra["textured_write"] = time.perf_counter() - t1
+    return {"entry": entry, "extra": extra, "glb": out}
 
 
 def _cascadio_job(source: str, fmt: str, tol: float, out_dir: str) -> dict:

@@ -17,47 +17,16 @@ import sys
 from pathlib import Path
 
 from prep import __version__
+from prep.cli_parser import Parser as _Parser
 from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, ConfigError, PrepError
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # argparse's own exit code is 2 too; keep the message one line
-        self.print_usage(sys.stderr)
-        print(f"prep: error: {message}", file=sys.stderr)
-        raise SystemExit(EXIT_USAGE)
-
-
 def _tessellation_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tolerance", type=float, metavar="MM", help="chord tolerance, mm (absolute)")
-    p.add_argument("--tolerance-rel", type=float, metavar="R",
-                   help="chord tolerance relative to each part's bounding-box diagonal")
-    p.add_argument("--angle", type=float, metavar="DEG", help="angular deflection, degrees (0, 90]")
-    p.add_argument("--max-edge", type=float, metavar="MM", help="longest triangle edge, mm")
-    p.add_argument("--max-triangles", type=int, metavar="N", help="triangle budget per part")
-    p.add_argument("--no-guarantee", action="store_true",
-                   help="measure the deviation but do not refine faces over the tolerance")
-    p.add_argument("--sewing-tolerance", type=float, metavar="MM",
-                   help="sewing and crack-closing tolerance, mm (default: derived per part)")
-    p.add_argument("--no-sew", action="store_true", help="mesh the faces as they are, unsewn")
-    p.add_argument("--no-weld", action="store_true",
-                   help="leave the mesh unwelded (no T-junction zipping or vertex merging)")
-    p.add_argument("--crease", type=float, metavar="DEG",
-                   help="split vertex normals where faces meet at more than DEG degrees")
-    p.add_argument("--material", metavar="PRESET",
-                   help="give every part this material preset, replacing the material rules "
-                        "(brushed_aluminium, metallic_paint, chrome, plastic, glass, rubber, plain, "
-                        "or one of the config's)")
-    p.add_argument("--format", choices=("glb", "gltf"), dest="gltf_format",
-                   help="glb (default): one binary file; gltf: JSON plus a .bin beside it")
-    p.add_argument("--jobs", "-j", type=int, metavar="N", help="worker processes")
-    p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run the parts on this Dask scheduler (tcp://host:8786) instead of locally")
-    p.add_argument("--memory-limit", type=float, metavar="MB",
-                   help="fail a file whose conversion needs more than MB of memory per worker")
+    from prep.config.cli_flags import add_flags
+
+    add_flags(p)  # every setting that has a flag, from prep.config.table
     p.add_argument("--force", action="store_true",
                    help="convert every input again, even those unchanged since the last run")
-    p.add_argument("--part-timeout", type=float, metavar="S",
-                   help="kill and fail a file whose conversion runs longer than S seconds")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -96,35 +65,6 @@ def _register_render(sub) -> None:
     register(sub)
 
 
-_FLAG_NAMES = {"chord_tolerance_mm": "--tolerance", "chord_tolerance_rel": "--tolerance-rel",
-               "angle_deg": "--angle", "max_edge_length_mm": "--max-edge",
-               "max_triangles": "--max-triangles", "jobs": "--jobs", "material": "--material",
-               "part_timeout_s": "--part-timeout", "sewing_tolerance_mm": "--sewing-tolerance",
-               "crease_deg": "--crease", "gltf_format": "--format", "scheduler": "--scheduler",
-               "memory_limit_mb": "--memory-limit"}
-
-
-def _cli_flags(args) -> dict:
-    return {
-        "chord_tolerance_mm": args.tolerance,
-        "chord_tolerance_rel": args.tolerance_rel,
-        "angle_deg": args.angle,
-        "max_edge_length_mm": args.max_edge,
-        "max_triangles": args.max_triangles,
-        "guarantee": False if args.no_guarantee else None,
-        "material": args.material,
-        "jobs": args.jobs,
-        "part_timeout_s": args.part_timeout,
-        "sew": False if args.no_sew else None,
-        "sewing_tolerance_mm": args.sewing_tolerance,
-        "weld": False if args.no_weld else None,
-        "crease_deg": args.crease,
-        "gltf_format": args.gltf_format,
-        "scheduler": args.scheduler,
-        "memory_limit_mb": args.memory_limit,
-    }
-
-
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.command is None:
@@ -147,7 +87,9 @@ def main(argv: list[str] | None = None) -> int:
 
 def _run(args) -> int:
     from prep.kernel.formats import find_cad_files
-    from prep.config.settings import Settings, apply_cli, expand_inputs, load_job, load_settings
+    from prep.config.cli_flags import from_args
+    from prep.config.settings import Settings
+    from prep.config.yaml_file import expand_inputs, load_job, load_settings
 
     if args.command == "report":
         return _report(Path(args.report), quiet=args.quiet)
@@ -160,14 +102,7 @@ def _run(args) -> int:
         job = load_job(args.config, profile=args.profile)
         settings = job.settings
         inputs, out_dir = list(job.inputs), Path(args.output or job.output)
-    try:
-        settings = apply_cli(settings, **_cli_flags(args))
-    except ConfigError as err:
-        # apply_cli names flags after the Settings fields; say the flag the user typed.
-        msg = str(err)
-        for field, flag in _FLAG_NAMES.items():
-            msg = msg.replace(f"--{field.replace('_', '-')}:", f"{flag}:")
-        raise ConfigError(msg) from None
+    settings = from_args(settings, args)  # errors name the flag the user typed
     missing = [i for i in inputs if not Path(i).exists()]
     if missing:
         raise ConfigError(f"input not found: {missing[0]}")
@@ -230,7 +165,7 @@ def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False
             else:
                 print(msg, file=sys.stderr)
 
-    report = run_batch(files, out_dir, settings, jobs=settings.jobs, progress=progress,
+    report = run_batch(files, out_dir, settings, jobs=settings.jobs.jobs, progress=progress,
                        started=started, force=force)
     if bar is not None:
         bar.close()

@@ -1,15 +1,28 @@
 """One CAD file through every stage, in this process: read, sew, mesh and measure, heal,
 materials, UVs and tangents, levels of detail, glTF.
 
-In:  a CAD file path, the output path, a `prep.config.settings.Settings` (and, from the
-     cache, the last run's entry as a hint).
-Out: the file's report entry (a dict, `prep.jobs.batch.REPORT_SCHEMA`); the glTF written
-     atomically. Never raises for bad data: a failed file's entry says why.
+In:  a CAD file path and a `prep.config.settings.Settings`; for `convert_file` also the
+     output path (and, from the cache, the last run's entry as a hint).
+Out: `convert_scene`: the `prep.mesh.part.Scene` and the file's typed report
+     (`prep.report.records.FileReport`, its output still None), nothing written; it raises
+     `PrepError` for bad data. `convert_file`, what a batch worker runs: that written
+     atomically as glTF, and the file's report.json entry as a dict; it never raises for
+     bad data: a failed file's entry says why.
 Units: mm, seconds.
 
-The stages are plain functions (`sew_prototype`, `mesh_and_heal`, `surface_data`, ...), so
-that a caller can run them one at a time; `prep.jobs.worker` runs `convert_file` in a
-worker process.
+The stages are plain functions, each returning its data and its record, so that a caller
+can run them one at a time (bench/tradeoff.py and bench/lod.py do):
+
+    read = read_model(source, settings)                                  # ReadModel
+    sewn = sew_prototype(proto, read.part_settings[k], read.model.max_edge_tolerance_mm)
+    presets = face_presets(sewn.proto, read.names[k], ps)                # Preset per face
+    part, mesh = mesh_part(sewn, ps)                                     # Part, MeshReport
+    part, healing = heal_part(part, sewn, ps, mesh)                      # Part, HealingRecord
+    part, uv = surface_data(part, sewn.proto, ps, presets)               # Part, UVRecord
+    scene, report = assemble_scene(read, settings, [MeshedPrototype(...), ...], sew_seconds=s)
+    report = write_output(scene, report, "out.glb", "glb")               # FileReport, written
+
+`mesh_and_heal` runs the three per-prototype stages; `convert_scene` runs them all.
 """
 
 from __future__ import annotations
@@ -20,7 +33,7 @@ import json
 import os
 import time
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -28,172 +41,266 @@ from prep import __version__
 from prep.errors import PrepError
 
 
+@dataclass(frozen=True)
+class ReadModel:
+    """A CAD file read, with what each prototype's stages need from the assembly.
+
+    Attributes:
+        source: the file's path, as given.
+        model: the `prep.kernel.read.CadModel` (mm).
+        names: per prototype, its own name, then the instance names it is placed under
+            (material rules match a part by any of them).
+        part_settings: per prototype, `Settings.for_part(its name)`.
+        instances: per prototype, how many nodes place it.
+        seconds: reading time, s.
+    """
+
+    source: str
+    model: object
+    names: tuple[tuple[str, ...], ...]
+    part_settings: tuple
+    instances: tuple[int, ...]
+    seconds: float
+
+
+@dataclass(frozen=True)
+class SewnPrototype:
+    """One prototype after the sewing stage.
+
+    Attributes:
+        proto: the prototype to mesh: the sewn one where sewing ran.
+        sewn: the sewing stage's record (`prep.kernel.sew.SewResult`), or None with sewing off.
+        tolerance_mm: the sewing and healing tolerance, mm.
+        diagonal_mm: the bounding-box diagonal of the unsewn shape, mm (`shape_diagonal`).
+    """
+
+    proto: object
+    sewn: object | None
+    tolerance_mm: float
+    diagonal_mm: float
+
+
+@dataclass(frozen=True)
+class MeshedPrototype:
+    """One prototype through meshing, healing and surface data: what `assemble_scene` takes.
+
+    Attributes:
+        name: the prototype's name.
+        part: the healed `Part` with its texcoords and tangents (face materials not set yet).
+        presets: the `prep.materials.presets.Preset` of each B-rep face.
+        mesh: the tessellation stage's `prep.kernel.tessellate.MeshReport` (times included).
+        healing: the sewing and healing record.
+        uv: the texcoord and tangent record.
+    """
+
+    name: str
+    part: object
+    presets: tuple
+    mesh: object
+    healing: object
+    uv: object
+
+
 def convert_file(source: str, output: str, settings, hint: dict | None = None) -> dict:
-    """Convert one file (runs inside a worker). Never raises for bad data: the entry
-    carries status "failed" and the one-line error.
+    """Convert one file and write it to `output` (runs inside a worker). Returns the
+    report.json entry (`FileReport.to_dict()`) plus "resolved_key" for the batch's cache.
+    Never raises for bad data: the entry (`FailedFile`) carries status "failed" and the
+    one-line error.
 
     `hint` ({"resolved": key, "entry": report entry}, from the cache) is the last run's
     result for the same input under other settings: when the settings in effect for each
     of this file's parts (`resolved_key`) are still the same, that entry is returned, marked
     cached, without meshing anything."""
-    from prep.kernel.read import read_cad
-    from prep.gltf.write import write_scene
-    from prep.mesh.part import Scene
+    from prep.report.records import FailedFile, entry_from_dict
 
     t0 = time.perf_counter()
-    entry = {"source": source, "output": None, "status": "failed", "error": None,
-             "material": settings.material, "validation": None, "preview": None}
     try:
-        model = read_cad(source, codepage=settings.name_codepage)
-        t_read = time.perf_counter() - t0
-        instances = np.bincount([n.part for n in model.nodes if n.part is not None],
-                                minlength=len(model.prototypes))
-        # Material rules match a part by its own name and by the names it is placed under.
-        names = [[proto.name] for proto in model.prototypes]
-        for node in model.nodes:
-            if node.part is not None and node.name and node.name not in names[node.part]:
-                names[node.part].append(node.name)
-        part_settings = [settings.for_part(proto.name) for proto in model.prototypes]
-        resolved = resolved_key(model, names, part_settings)
+        read = read_model(source, settings)
+        resolved = resolved_key(read.model, read.names, read.part_settings)
         if hint is not None and hint.get("resolved") == resolved:
-            return dict(hint["entry"], cached=True, resolved_key=resolved,
-                        seconds=time.perf_counter() - t0)
-        entry["resolved_key"] = resolved
-        # Sew every prototype before meshing any: sewing's time bound forks a child, and
-        # a fork is only safe before OCCT's mesher has started its thread pool.
-        t_s = time.perf_counter()
-        sewn = [sew_prototype(proto, ps, model.max_edge_tolerance_mm)
-                for proto, ps in zip(model.prototypes, part_settings)]
-        t_sew = time.perf_counter() - t_s
-        parts, meshes, materials, extras, lods = [], [], [], [], []
-        t_mesh = t_measure = t_weld = t_uv = t_lod = 0.0
-        for k, (sew_info, ps) in enumerate(zip(sewn, part_settings)):
-            presets = face_presets(sew_info["proto"], tuple(names[k]), ps)
-            part, mesh = mesh_and_heal(sew_info, ps, presets)
-            index = []
-            for p in presets:
-                if p not in materials:
-                    materials.append(p)
-                index.append(materials.index(p))
-            part = dataclasses.replace(part, face_material=np.asarray(index, dtype=np.int32))
-            mesh["materials"] = sorted({p.name for p in presets})
-            levels = []
-            if settings.lods and part.n_triangles:
-                from prep.mesh.lod import build_lods
-
-                t_l = time.perf_counter()
-                levels = build_lods(part, settings.lods)
-                t_lod += time.perf_counter() - t_l
-            lods.append(tuple((level, info.screen_coverage) for level, info in levels))
-            mesh["lods"] = [asdict(info) for _, info in levels]
-            extras.append({"prep": {"part": k, "source": os.path.basename(source),
-                                    "tolerance_mm": mesh["tolerance_mm"],
-                                    "max_deviation_mm": mesh["max_deviation_mm"],
-                                    "p99_deviation_mm": mesh["p99_deviation_mm"],
-                                    "guarantee": mesh["guarantee"], "version": __version__}})
-            t_mesh += mesh.pop("_seconds_mesh")
-            t_measure += mesh.pop("_seconds_measure")
-            t_weld += mesh["healing"]["weld_seconds"]
-            t_uv += mesh["uv"]["seconds"]
-            mesh["instances"] = int(instances[k])
-            parts.append(part)
-            meshes.append(mesh)
-        tolerance = min((m["tolerance_mm"] for m in meshes), default=None)
-        worst_max = max((m["max_deviation_mm"] for m in meshes), default=0.0)
-        provenance = {
-            "prep_version": __version__,
-            "source": os.path.basename(source),
-            "unit": model.unit,
-            "tolerance_mm": tolerance,
-            "angle_deg": settings.angle_deg,
-            "max_deviation_mm": worst_max,
-            "chord_tolerance_mm": settings.chord_tolerance_mm,
-            "chord_tolerance_rel": settings.chord_tolerance_rel,
-            "materials": sorted({p.name for p in materials}),
-        }
-        scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance,
-                      materials=tuple(materials), part_extras=tuple(extras),
-                      mm_per_repeat=settings.mm_per_repeat, up_axis=settings.up_axis,
-                      part_lods=tuple(lods) if any(lods) else (),
-                      # Open surfaces show their back; closed solids never do (culling).
-                      double_sided=tuple(m["open_edges"] > 0 for m in meshes))
-        t_w = time.perf_counter()
-        sizes = write_scene(scene, output, fmt=settings.gltf_format)
-        t_write = time.perf_counter() - t_w
-        statuses = [m["guarantee"] for m in meshes]
-        order = ["budget_triangles", "budget_time", "rounds", "stalled", "model_tolerance", "off", "met"]
-        heal = [m["healing"] for m in meshes]
-
-        def total(key):
-            vals = [h[key] for h in heal if h[key] is not None]
-            return sum(vals) if vals else None
-
-        entry.update({
-            "output": output, "status": "ok", "format": model.format, "unit": model.unit,
-            "triangles": int(sum(p.n_triangles for p in parts)),
-            "triangles_drawn": int(sum(p.n_triangles * int(n) for p, n in zip(parts, instances))),
-            "max_deviation_mm": worst_max,
-            "p99_deviation_mm": max((m["p99_deviation_mm"] for m in meshes), default=0.0),
-            # Sewing widens the tolerance of the edges it joins to cover their gap: the
-            # sewn model's own tolerance is then what the mesh can be held to.
-            "model_tolerance_mm": max([model.max_edge_tolerance_mm]
-                                      + [m["model_tolerance_mm"] for m in meshes
-                                         if m["model_tolerance_mm"] > m["tolerance_mm"]]),
-            "tolerance_mm": tolerance,
-            "guarantee": next((s for s in order if s in statuses), "met"),
-            "open_edges": int(total("open_edges_after")), "open_edge_length_mm": float(total("open_length_after_mm")),
-            "open_edges_before": int(total("open_edges_before")),
-            "open_edge_length_before_mm": float(total("open_length_before_mm")),
-            "crack_length_mm": total("crack_length_after_mm"),
-            "non_manifold_edges": int(total("non_manifold_after")),
-            "tjunctions_fixed": int(total("tjunctions_fixed")),
-            "degenerate_removed": int(total("degenerate_removed")),
-            "sew_bound_hit": sorted({h["sew_skipped"] for h in heal if h["sew_bound_hit"]}) or None,
-            "xatlas_seconds": float(sum(m["uv"]["xatlas_seconds"] for m in meshes)),
-            "uv_fallbacks": int(sum(m["uv"]["fallback"] for m in meshes)),
-            "materials": sorted({p.name for p in materials}),
-            "bytes": sizes,
-            "seconds_by_stage": {"read": t_read, "sew": t_sew, "mesh": t_mesh, "measure": t_measure,
-                                 "weld": t_weld, "uv": t_uv, "lod": t_lod, "write": t_write},
-            "meshes": meshes,
-        })
+            # The cache hands on only entries that read back as records (cache.find).
+            last = dataclasses.replace(entry_from_dict(hint["entry"]), cached=True,
+                                       seconds=time.perf_counter() - t0)
+            return dict(last.to_dict(), resolved_key=resolved)
+        scene, report = convert_scene(source, settings, read=read)
+        report = write_output(scene, report, output, settings.output.gltf_format)
+        report = dataclasses.replace(report, seconds=time.perf_counter() - t0)
+        return dict(report.to_dict(), resolved_key=resolved)
     except PrepError as err:
-        entry["error"] = str(err) if err.path else f"{source}: {err}"
+        error = str(err) if err.path else f"{source}: {err}"
     except MemoryError:
-        entry["error"] = f"{source}: out of memory" + limit_note(settings)
+        error = f"{source}: out of memory" + limit_note(settings)
     except Exception as err:  # a bug or an unexpected kernel failure: report it, go on
         if "OutOfMemory" in type(err).__name__:  # OCCT's Standard_OutOfMemory
-            entry["error"] = f"{source}: out of memory in OCCT" + limit_note(settings)
-            entry["seconds"] = time.perf_counter() - t0
-            return entry
-        last = traceback.extract_tb(err.__traceback__)[-1]
-        entry["error"] = (f"{source}: internal error {type(err).__name__}: {err} "
-                          f"(at {os.path.basename(last.filename)}:{last.lineno})").replace("\n", " ")
-    entry["seconds"] = time.perf_counter() - t0
-    return entry
+            error = f"{source}: out of memory in OCCT" + limit_note(settings)
+        else:
+            last_frame = traceback.extract_tb(err.__traceback__)[-1]
+            error = (f"{source}: internal error {type(err).__name__}: {err} "
+                     f"(at {os.path.basename(last_frame.filename)}:{last_frame.lineno})").replace("\n", " ")
+    return FailedFile(source=source, error=error, material=settings.materials.material,
+                      seconds=time.perf_counter() - t0).to_dict()
 
 
-def sew_prototype(proto, part_settings, file_tolerance_mm: float) -> dict:
-    """Sew one prototype's faces (when its settings ask for it). Returns {"proto": the
-    prototype to mesh, "sewn": the SewResult or None, "tolerance_mm": the healing
-    tolerance, "diagonal_mm": the bounding-box diagonal (`shape_diagonal`)}."""
+def convert_scene(source, settings, *, read: ReadModel | None = None):
+    """Every stage but writing, in this process: (the `Scene`, its
+    `prep.report.records.FileReport` with output, bytes and the write time still None).
+    Raises `PrepError` for bad data. `read`: `read_model(source, settings)` when the
+    caller has it already (its time still counts in the report)."""
+    t0 = time.perf_counter()
+    if read is None:
+        read = read_model(source, settings)
+        before = 0.0
+    else:
+        before = read.seconds
+    # Sew every prototype before meshing any: sewing's time bound forks a child, and
+    # a fork is only safe before OCCT's mesher has started its thread pool.
+    t_s = time.perf_counter()
+    sewn = [sew_prototype(proto, ps, read.model.max_edge_tolerance_mm)
+            for proto, ps in zip(read.model.prototypes, read.part_settings)]
+    t_sew = time.perf_counter() - t_s
+    meshed = [mesh_and_heal(s, ps, face_presets(s.proto, read.names[k], ps))
+              for k, (s, ps) in enumerate(zip(sewn, read.part_settings))]
+    scene, report = assemble_scene(read, settings, meshed, sew_seconds=t_sew)
+    return scene, dataclasses.replace(report, seconds=before + time.perf_counter() - t0)
+
+
+def read_model(source, settings) -> ReadModel:
+    """Read the CAD file (`prep.kernel.read.read_cad`) and resolve each prototype's names,
+    settings and instance count. Raises `CadReadError` for a file that is not usable CAD."""
+    from prep.kernel.read import read_cad
+
+    t0 = time.perf_counter()
+    model = read_cad(source, codepage=settings.output.name_codepage)
+    seconds = time.perf_counter() - t0
+    instances = np.bincount([n.part for n in model.nodes if n.part is not None],
+                            minlength=len(model.prototypes))
+    # Material rules match a part by its own name and by the names it is placed under.
+    names = [[proto.name] for proto in model.prototypes]
+    for node in model.nodes:
+        if node.part is not None and node.name and node.name not in names[node.part]:
+            names[node.part].append(node.name)
+    return ReadModel(source=source, model=model, names=tuple(tuple(n) for n in names),
+                     part_settings=tuple(settings.for_part(proto.name) for proto in model.prototypes),
+                     instances=tuple(int(n) for n in instances), seconds=seconds)
+
+
+def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, sew_seconds: float):
+    """The materials, levels of detail and provenance of every meshed prototype, put
+    together: (the `Scene`, its `FileReport`, not written; its seconds the sum of the stage
+    times, which `convert_scene` replaces by the wall time)."""
+    from prep.mesh.part import Scene
+    from prep.report.records import FileReport, MeshRecord, StageSeconds
+
+    model, source = read.model, read.source
+    parts, records, extras, lods = [], [], [], []
+    materials: tuple = ()
+    t_mesh = t_measure = t_weld = t_uv = t_lod = 0.0
+    for k, m in enumerate(meshed):
+        index, materials = material_index(m.presets, materials)
+        part = dataclasses.replace(m.part, face_material=index)
+        t_l = time.perf_counter()
+        levels, level_records = lod_levels(part, settings.output.lods)
+        t_lod += time.perf_counter() - t_l
+        lods.append(tuple((level, r.screen_coverage) for level, r in zip(levels, level_records)))
+        rec = MeshRecord.of(name=m.name, triangles=part.n_triangles, mesh=m.mesh, healing=m.healing, uv=m.uv,
+                            materials=tuple(sorted({p.name for p in m.presets})), lods=level_records,
+                            instances=read.instances[k])
+        extras.append({"prep": {"part": k, "source": os.path.basename(source),
+                                "tolerance_mm": rec.tolerance_mm,
+                                "max_deviation_mm": rec.max_deviation_mm,
+                                "p99_deviation_mm": rec.p99_deviation_mm,
+                                "guarantee": rec.guarantee, "version": __version__}})
+        t_mesh += m.mesh.seconds_mesh
+        t_measure += m.mesh.seconds_measure + m.healing.remeasure_seconds
+        t_weld += m.healing.weld_seconds
+        t_uv += m.uv.seconds
+        parts.append(part)
+        records.append(rec)
+    tolerance = min((r.tolerance_mm for r in records), default=None)
+    worst_max = max((r.max_deviation_mm for r in records), default=0.0)
+    names = sorted({p.name for p in materials})
+    provenance = {
+        "prep_version": __version__,
+        "source": os.path.basename(source),
+        "unit": model.unit,
+        "tolerance_mm": tolerance,
+        "angle_deg": settings.tessellation.angle_deg,
+        "max_deviation_mm": worst_max,
+        "chord_tolerance_mm": settings.tessellation.chord_tolerance_mm,
+        "chord_tolerance_rel": settings.tessellation.chord_tolerance_rel,
+        "materials": names,
+    }
+    scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance,
+                  materials=materials, part_extras=tuple(extras),
+                  mm_per_repeat=settings.uv.mm_per_repeat, up_axis=settings.output.up_axis,
+                  part_lods=tuple(lods) if any(lods) else (),
+                  # Open surfaces show their back; closed solids never do (culling).
+                  double_sided=tuple(r.open_edges > 0 for r in records))
+    stages = StageSeconds(read=read.seconds, sew=sew_seconds, mesh=t_mesh, measure=t_measure, weld=t_weld,
+                          uv=t_uv, lod=t_lod)
+    report = FileReport.of(source=source, material=settings.materials.material, format=model.format,
+                           unit=model.unit, meshes=tuple(records),
+                           file_edge_tolerance_mm=model.max_edge_tolerance_mm, materials=names,
+                           seconds_by_stage=stages,
+                           seconds=read.seconds + sew_seconds + t_mesh + t_measure + t_weld + t_uv + t_lod)
+    return scene, report
+
+
+def write_output(scene, report, output: str, fmt: str):
+    """Write `scene` to `output` atomically as "glb" or "gltf" (JSON + .bin); returns
+    `report` with the output, its byte counts and the write time."""
+    from prep.gltf.write import write_scene
+
+    t_w = time.perf_counter()
+    sizes = write_scene(scene, output, fmt=fmt)
+    return report.written(output, sizes, time.perf_counter() - t_w)
+
+
+def material_index(presets, materials: tuple) -> tuple[np.ndarray, tuple]:
+    """((n_faces,) int32: each face's index into the scene's materials, the materials with
+    this part's new presets appended), materials in order of first use."""
+    out = list(materials)
+    index = []
+    for p in presets:
+        if p not in out:
+            out.append(p)
+        index.append(out.index(p))
+    return np.asarray(index, dtype=np.int32), tuple(out)
+
+
+def lod_levels(part, ratios) -> tuple[tuple, tuple]:
+    """The part's coarser levels (`prep.mesh.lod.build_lods`) at the triangle fractions
+    `ratios`: (level Parts over the part's own vertices, their `LodLevel` records); both
+    empty without ratios or triangles."""
+    from prep.report.records import LodLevel
+
+    if not ratios or not part.n_triangles:
+        return (), ()
+    from prep.mesh.lod import build_lods
+
+    levels = build_lods(part, ratios)
+    return tuple(level for level, _ in levels), tuple(LodLevel.of(info) for _, info in levels)
+
+
+def sew_prototype(proto, part_settings, file_tolerance_mm: float) -> SewnPrototype:
+    """Sew one prototype's faces (when its settings ask for it); the result holds the
+    prototype to mesh and the sewing stage's `SewResult`."""
     from prep.kernel.sew import default_sewing_tolerance, prototype_with_shape, sew
     from prep.kernel.tessellate import shape_diagonal
 
     diag = shape_diagonal(proto.shape)
-    tol = part_settings.sewing_tolerance_mm
+    tol = part_settings.healing.sewing_tolerance_mm
     if tol is None:
         tol = default_sewing_tolerance(diag, file_tolerance_mm)
-    info = {"proto": proto, "sewn": None, "tolerance_mm": float(tol), "diagonal_mm": diag}
-    if part_settings.sew and proto.faces:
-        result = sew(proto.shape, tolerance_mm=tol, max_faces=part_settings.sew_max_faces,
-                     max_seconds=part_settings.sew_max_seconds)
-        info["sewn"] = result
-        info["proto"] = prototype_with_shape(proto, result)
-    return info
+    if not (part_settings.healing.sew and proto.faces):
+        return SewnPrototype(proto=proto, sewn=None, tolerance_mm=float(tol), diagonal_mm=diag)
+    result = sew(proto.shape, tolerance_mm=tol, max_faces=part_settings.healing.sew_max_faces,
+                 max_seconds=part_settings.healing.sew_max_seconds)
+    return SewnPrototype(proto=prototype_with_shape(proto, result), sewn=result, tolerance_mm=float(tol),
+                         diagonal_mm=diag)
 
 
-def resolved_key(model, names: list[list[str]], part_settings: list) -> str:
+def resolved_key(model, names, part_settings) -> str:
     """sha256 of the settings in effect for each of a file's parts: its override applied
     (`Settings.for_part`) and the presets its faces get, rather than every override and
     rule of the run; so a change to the rim's override does not rebuild a file without a
@@ -202,7 +309,7 @@ def resolved_key(model, names: list[list[str]], part_settings: list) -> str:
     for proto, nm, ps in zip(model.prototypes, names, part_settings):
         presets = face_presets(proto, tuple(nm), ps)
         used = sorted({json.dumps(asdict(p), sort_keys=True, default=str) for p in presets})
-        own = dataclasses.replace(ps, material_rules=(), presets=(), material=None).key()
+        own = ps.with_options(material_rules=(), presets=(), material=None).key()
         per_part.append([proto.name, own, used])
     return hashlib.sha256(json.dumps(per_part, sort_keys=True).encode()).hexdigest()
 
@@ -220,91 +327,59 @@ def face_presets(proto, names: tuple[str, ...], part_settings) -> list:
     return part_settings.presets_of(names, rgb, list(layers))
 
 
-def mesh_and_heal(sew_info: dict, part_settings, presets: list):
-    """Mesh, measure and heal one (sewn) prototype; `presets` per face decide its UVs and
-    tangents. Returns (Part, the report's mesh entry with "_seconds_mesh" and
-    "_seconds_measure" for the caller to pop)."""
-    from prep.kernel.sew import REASON_NO_FREE_EDGES, free_edge_points
-    from prep.kernel.tessellate import mesh_prototype, remeasure_changed
-    from prep.mesh.edges import edge_stats
-    from prep.mesh.heal import heal_mesh
+def mesh_and_heal(sewn: SewnPrototype, part_settings, presets: list) -> MeshedPrototype:
+    """Mesh, measure and heal one (sewn) prototype, then make its surface data; `presets`
+    per face decide its UVs and tangents (`mesh_part`, `heal_part`, `surface_data`)."""
+    part, mesh = mesh_part(sewn, part_settings)
+    part, healing = heal_part(part, sewn, part_settings, mesh)
+    part, uv = surface_data(part, sewn.proto, part_settings, presets)
+    return MeshedPrototype(name=sewn.proto.name, part=part, presets=tuple(presets), mesh=mesh,
+                           healing=healing, uv=uv)
 
-    proto, sr, tol = sew_info["proto"], sew_info["sewn"], sew_info["tolerance_mm"]
-    diag = sew_info["diagonal_mm"]  # sewing moves edges by at most the tolerance
-    part, rep = mesh_prototype(proto, part_settings.mesh_settings(diag), diagonal_mm=diag)
-    healing = {
-        "sewing_tolerance_mm": tol, "sewn": sr is not None and sr.skipped_reason is None,
-        "sew_seconds": sr.seconds if sr else 0.0, "sew_skipped": sr.skipped_reason if sr else "sew off",
-        "sew_bound_hit": bool(sr is not None and sr.bound_hit),
-        "brep_free_edges_before": sr.free_edges_in if sr else None,
-        "brep_free_length_before_mm": sr.free_boundary_length_in_mm if sr else None,
-        "brep_free_edges": sr.free_edges if sr else None,
-        "brep_free_length_mm": sr.free_boundary_length_mm if sr else None,
-        "weld_seconds": 0.0,
-    }
-    healed_dev = 0.0
-    if part_settings.weld:
-        # The sewn B-rep's free edges are its true boundary, which healing leaves open. An
-        # unsewn B-rep (sewing off, failed or over a bound) calls every patch edge free,
-        # so it cannot tell cracks from boundary: then every open edge is a candidate.
-        trusted = sr is not None and sr.skipped_reason in (None, REASON_NO_FREE_EDGES)
-        points = free_edge_points(sr.shape, tol / 2) if trusted else None
-        unhealed = part
-        # Thin holes and cracks up to the chord tolerance wide are closed too: the chord
-        # error already lets the mesh stand that far off the surface, and the changed
-        # triangles are measured again below.
-        part, w = heal_mesh(part, tolerance_mm=tol, crease_deg=part_settings.crease_deg,
-                            boundary_points=points, fill_width_mm=rep.tolerance_mm)
-        t_m = time.perf_counter()
-        healed_dev, changed = remeasure_changed(proto.faces, unhealed, part)
-        healing["remeasure_seconds"] = time.perf_counter() - t_m
-        healing.update({
-            "open_edges_before": w.open_edges_before, "open_length_before_mm": w.open_length_before_mm,
-            "open_edges_after": w.open_edges_after, "open_length_after_mm": w.open_length_after_mm,
-            "boundary_length_after_mm": w.boundary_length_after_mm,
-            "crack_length_after_mm": w.crack_length_after_mm,
-            "non_manifold_before": w.non_manifold_before, "non_manifold_after": w.non_manifold_after,
-            "tjunctions_fixed": w.tjunctions_fixed, "degenerate_removed": w.degenerate_removed,
-            "holes_filled": w.holes_filled,
-            "merged_points": w.merged_points, "refused_merges": w.refused_merges,
-            "crease_splits": w.crease_splits, "flipped_triangles": w.flipped_triangles,
-            "max_moved_mm": w.max_moved_mm, "weld_seconds": w.seconds,
-            "triangles_changed": changed, "changed_max_deviation_mm": healed_dev,
-        })
-    else:
-        stats = edge_stats(part.positions, part.triangles, max(diag * 1e-9, 1e-9))
-        healing.update({
-            "open_edges_before": stats.open_edges, "open_length_before_mm": stats.open_length_mm,
-            "open_edges_after": stats.open_edges, "open_length_after_mm": stats.open_length_mm,
-            "boundary_length_after_mm": None, "crack_length_after_mm": None,
-            "non_manifold_before": stats.non_manifold_edges, "non_manifold_after": stats.non_manifold_edges,
-            "tjunctions_fixed": 0, "degenerate_removed": 0, "holes_filled": 0, "merged_points": 0,
-            "refused_merges": 0,
-            "crease_splits": 0, "flipped_triangles": 0, "max_moved_mm": 0.0,
-            "triangles_changed": 0, "changed_max_deviation_mm": 0.0, "remeasure_seconds": 0.0,
-        })
-    t_uv = time.perf_counter()
-    part, uv_entry = surface_data(part, proto, part_settings, presets)
-    uv_entry["seconds"] = time.perf_counter() - t_uv
-    # The triangles healing changed were measured again (remeasure_changed); the others
-    # keep their samples. The max over both is what the written mesh holds (the samples of
-    # triangles healing replaced stay in, which can only overstate it).
-    max_dev = max(rep.max_deviation_mm, healed_dev)
-    mesh = {
-        "name": proto.name, "triangles": part.n_triangles,
-        "max_deviation_mm": max_dev, "mesh_max_deviation_mm": rep.max_deviation_mm,
-        "p99_deviation_mm": rep.p99_deviation_mm,
-        "tolerance_mm": rep.tolerance_mm, "model_tolerance_mm": rep.model_tolerance_mm,
-        "guarantee": rep.guarantee, "faces": rep.faces, "faces_refined": rep.faces_refined,
-        "faces_over": rep.faces_over, "faces_unmeasured": rep.faces_unmeasured,
-        "faces_area_mismatch": rep.faces_area_mismatch,
-        "estimated_triangles": rep.estimated_triangles, "rounds": rep.rounds,
-        "open_edges": healing["open_edges_after"], "message": rep.message, "healing": healing,
-        "uv": uv_entry,
-        "_seconds_mesh": rep.seconds_mesh,
-        "_seconds_measure": rep.seconds_measure + healing["remeasure_seconds"],
-    }
-    return part, mesh
+
+def mesh_part(sewn: SewnPrototype, part_settings):
+    """Tessellate and measure one (sewn) prototype: (Part, `prep.kernel.tessellate.MeshReport`)."""
+    from prep.kernel.tessellate import mesh_prototype
+
+    diag = sewn.diagonal_mm  # sewing moves edges by at most the tolerance
+    return mesh_prototype(sewn.proto, part_settings.mesh_settings(diag), diagonal_mm=diag)
+
+
+def heal_part(part, sewn: SewnPrototype, part_settings, mesh):
+    """Heal one prototype's mesh (`prep.mesh.heal.heal_mesh`; with weld off, only count its
+    open edges) and measure again the triangles healing changed: (Part, HealingRecord).
+    `mesh` is the tessellation stage's MeshReport (its chord tolerance bounds the holes
+    healing may fill)."""
+    from prep.kernel.sew import REASON_NO_FREE_EDGES, free_edge_points
+    from prep.kernel.tessellate import remeasure_changed
+    from prep.mesh.edges import edge_stats
+    from prep.mesh.heal import WeldReport, heal_mesh
+    from prep.report.records import HealingRecord
+
+    proto, sr, tol = sewn.proto, sewn.sewn, sewn.tolerance_mm
+    if not part_settings.healing.weld:
+        stats = edge_stats(part.positions, part.triangles, max(sewn.diagonal_mm * 1e-9, 1e-9))
+        unhealed = WeldReport(open_edges_before=stats.open_edges, open_length_before_mm=stats.open_length_mm,
+                              open_edges_after=stats.open_edges, open_length_after_mm=stats.open_length_mm,
+                              non_manifold_before=stats.non_manifold_edges,
+                              non_manifold_after=stats.non_manifold_edges)
+        return part, HealingRecord.of(sewing_tolerance_mm=tol, sew=sr, weld=unhealed, welded=False)
+    # The sewn B-rep's free edges are its true boundary, which healing leaves open. An
+    # unsewn B-rep (sewing off, failed or over a bound) calls every patch edge free,
+    # so it cannot tell cracks from boundary: then every open edge is a candidate.
+    trusted = sr is not None and sr.skipped_reason in (None, REASON_NO_FREE_EDGES)
+    points = free_edge_points(sr.shape, tol / 2) if trusted else None
+    unhealed = part
+    # Thin holes and cracks up to the chord tolerance wide are closed too: the chord
+    # error already lets the mesh stand that far off the surface, and the changed
+    # triangles are measured again below.
+    part, w = heal_mesh(part, tolerance_mm=tol, crease_deg=part_settings.healing.crease_deg,
+                        boundary_points=points, fill_width_mm=mesh.tolerance_mm)
+    t_m = time.perf_counter()
+    healed_dev, changed = remeasure_changed(proto.faces, unhealed, part)
+    return part, HealingRecord.of(sewing_tolerance_mm=tol, sew=sr, weld=w, welded=True, triangles_changed=changed,
+                                  changed_max_deviation_mm=healed_dev,
+                                  remeasure_seconds=time.perf_counter() - t_m)
 
 
 # xatlas measured here at about 0.37 ms per triangle on a 78 k-triangle rim (28.5 s) and
@@ -315,57 +390,52 @@ XATLAS_SECONDS_PER_TRIANGLE = 0.4e-3
 
 def surface_data(part, proto, part_settings, presets: list):
     """Texture coordinates and tangent frames, only where the part's materials sample a
-    texture or need a frame (`prep.materials.presets`). Returns (part, the report's "uv" entry).
+    texture or need a frame (`prep.materials.presets`). Returns (part, UVRecord).
 
     One part has one set of vertex data: where its faces have several presets, the one
     on the most faces among those needing most decides (a paint part with a rubber seal
     gets the paint's atlas; the seal's primitive then writes neither attribute)."""
     from prep.kernel.surface import FaceSurfaces
     from prep.materials.presets import needs
+    from prep.report.records import UVRecord
 
+    t0 = time.perf_counter()
     surfaces = FaceSurfaces(proto.faces)
     counts: dict = {}
     for p in presets:
         counts[p] = counts.get(p, 0) + 1
     # Needing more (texcoord + tangent > tangent > nothing) wins, then the face count.
     top = max(counts, key=lambda p: (p.needs.texcoord + p.needs.tangent, counts[p]), default=None)
-    need = needs(top, part_settings.tangent_source, part_settings.uv_mode)
-    names = sorted({p.name for p in presets})
-    entry = {"material": ", ".join(names) if names else None, "texcoord": need.texcoord, "tangent_source": None,
-             "mode_used": None, "fallback": False, "fallback_reason": None, "xatlas_seconds": 0.0,
-             "charts": None, "stretch_median": None, "stretch_p99": None, "mirrored_triangles": None,
-             "vertices_before": len(part.positions), "vertices_after": len(part.positions),
-             "frame_errors": None}
+    need = needs(top, part_settings.uv.tangent_source, part_settings.uv.uv_mode)
+    before = len(part.positions)
+    u = early = errors = None
     if need.texcoord:
         from prep.mesh.uv import UVSettings, texcoords
 
         mode = need.uv_mode or "atlas"
-        early = None
-        if mode == "atlas" and part.n_triangles * XATLAS_SECONDS_PER_TRIANGLE > part_settings.uv_max_seconds:
+        if mode == "atlas" and part.n_triangles * XATLAS_SECONDS_PER_TRIANGLE > part_settings.uv.uv_max_seconds:
             mode = "surface"
             early = (f"xatlas skipped: {part.n_triangles} triangles predicted over "
-                     f"uv_max_seconds ({part_settings.uv_max_seconds:g} s)")
-        settings = UVSettings(mode=mode, mm_per_repeat=part_settings.mm_per_repeat,
-                              atlas_resolution=part_settings.atlas_resolution,
-                              atlas_padding=part_settings.atlas_padding,
-                              max_cost=part_settings.atlas_max_cost,
-                              max_chart_area=part_settings.atlas_max_chart_area_mm2 or 0.0,
-                              max_seconds=part_settings.uv_max_seconds)
+                     f"uv_max_seconds ({part_settings.uv.uv_max_seconds:g} s)")
+        settings = UVSettings(mode=mode, mm_per_repeat=part_settings.uv.mm_per_repeat,
+                              atlas_resolution=part_settings.uv.atlas_resolution,
+                              atlas_padding=part_settings.uv.atlas_padding,
+                              max_cost=part_settings.uv.atlas_max_cost,
+                              max_chart_area=part_settings.uv.atlas_max_chart_area_mm2 or 0.0,
+                              max_seconds=part_settings.uv.uv_max_seconds)
         part, u = texcoords(part, surfaces, settings)
-        entry.update({"mode_used": u.mode_used, "fallback": bool(u.fallback or early),
-                      "fallback_reason": early or u.fallback_reason, "xatlas_seconds": u.xatlas_seconds or 0.0,
-                      "charts": u.charts, "stretch_median": u.stretch_median, "stretch_p99": u.stretch_p99,
-                      "mirrored_triangles": u.mirrored_triangles, "vertices_after": len(part.positions)})
     if need.tangent:
         from prep.mesh.tangents import frame_errors, with_tangents
 
         part = with_tangents(part, need.tangent_source, surfaces)
-        entry.update({"tangent_source": need.tangent_source, "vertices_after": len(part.positions),
-                      "frame_errors": frame_errors(part.normals, part.tangent)})
-    return part, entry
+        errors = frame_errors(part.normals, part.tangent)
+    return part, UVRecord.of(preset_names=sorted({p.name for p in presets}), texcoord=need.texcoord,
+                             vertices_before=before, vertices_after=len(part.positions), uv=u,
+                             early_fallback=early, tangent_source=need.tangent_source if need.tangent else None,
+                             frame_errors=errors, seconds=time.perf_counter() - t0)
 
 
 
 def limit_note(settings) -> str:
-    limit = getattr(settings, "memory_limit_mb", None)
+    limit = settings.jobs.memory_limit_mb
     return f" (memory_limit_mb is {limit:g})" if limit else ""

@@ -3,8 +3,9 @@
 In:  the committed sample_cad/ files (and broken files made in tmp_path), converted by the
      real pipeline (OCCT, worker processes) through `prep.cli.main` in-process, or through
      `python -m prep.cli` where the process exit itself is the point.
-Out: assertions on exit codes, the GLB files (read back by the small parser below and
-     checked by the real Khronos glTF-Validator) and report.json (against REPORT_SCHEMA).
+Out: assertions on exit codes, the GLB files (read back by conftest.read_glb and
+     checked by the real Khronos glTF-Validator) and report.json (against
+     prep/schema/report.schema.json).
 Units: glTF in metres, report.json in mm; tolerances asserted as the report states them.
 
 A coarse tolerance (0.5 mm) keeps these fast: the car body is a 4 m B-spline loft.
@@ -18,92 +19,29 @@ import os
 import re
 import shutil
 import stat
-import struct
 import subprocess
 import sys
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # lets `pytest tests/test_batch.py` run from anywhere
-    sys.path.insert(0, str(REPO))
+from conftest import (BATCH_TOLERANCE, REPO, SAMPLES, assert_valid, node_matrix, read_glb,
+                      read_report)
 
 from prep import __version__
-from prep.gltf import validate  # noqa: E402
-from prep.jobs.batch import REPORT_SCHEMA  # noqa: E402
-from prep.cli import main  # noqa: E402
-from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, PrepError  # noqa: E402
+from prep.report.records import SCHEMA_PATH
+from prep.cli import main
+from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE
 
-SAMPLES = REPO / "sample_cad"
-COARSE = "0.5"  # mm
+COARSE = BATCH_TOLERANCE  # mm, as `batch_wheels` converts the wheel assembly
 CORNERS = ("FL", "FR", "RL", "RR")
 RED = (0.50, 0.02, 0.03)
 TYRE_BLACK = (0.04, 0.04, 0.045)
-GUARANTEES = {"met", "model_tolerance", "budget_triangles", "budget_time", "rounds", "stalled", "off"}
+REPORT_SCHEMA = json.loads(SCHEMA_PATH.read_text(encoding="utf-8"))
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-@pytest.fixture(scope="session")
-def validator():
-    """`validate_gltf`, installing the pinned validator into .tools once if it is missing."""
-    if shutil.which("node") is None:
-        pytest.skip("node is not on PATH; the Khronos glTF validator needs Node.js")
-    if not validate.validator_available():
-        try:
-            validate.install_validator()
-        except PrepError as e:
-            pytest.fail(f"{e}\nInstall it by hand, from {REPO}: {validate.INSTALL_COMMAND}")
-        problem = validate.validator_problem()
-        if problem:
-            pytest.fail(problem)
-    return validate.validate_gltf
-
-
-def assert_valid(validator, paths) -> None:
-    """Khronos validator: 0 errors and 0 warnings for every file."""
-    paths = [str(p) for p in paths]
-    reports = validator(paths)
-    bad = {}
-    for p in paths:
-        r = reports[p]
-        if r["numErrors"] or r["numWarnings"]:
-            bad[Path(p).name] = [(m.get("code"), m.get("message")) for m in r["messages"]
-                                 if m.get("severity", 0) <= 1][:5]
-    assert not bad, f"validator errors/warnings: {bad}"
-
-
-def read_glb(path) -> tuple[dict, bytes]:
-    """(JSON document, BIN chunk) of a GLB file, checking the container framing."""
-    data = Path(path).read_bytes()
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    assert magic == 0x46546C67 and version == 2 and length == len(data)
-    jlen, jtype = struct.unpack_from("<II", data, 12)
-    assert jtype == 0x4E4F534A
-    doc = json.loads(data[20:20 + jlen].decode("utf-8"))
-    rest = 20 + jlen
-    binary = b""
-    if rest < len(data):
-        blen, btype = struct.unpack_from("<II", data, rest)
-        assert btype == 0x004E4942
-        binary = data[rest + 8: rest + 8 + blen]
-    return doc, binary
-
-
-def _trs_matrix(node: dict) -> np.ndarray:
-    if "matrix" in node:
-        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
-    x, y, z, w = node.get("rotation", (0.0, 0.0, 0.0, 1.0))
-    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    m = np.eye(4)
-    m[:3, :3] = r * np.array(node.get("scale", (1.0, 1.0, 1.0)))
-    m[:3, 3] = node.get("translation", (0.0, 0.0, 0.0))
-    return m
 
 
 def world_nodes(doc: dict):
@@ -112,7 +50,7 @@ def world_nodes(doc: dict):
     stack = [(i, np.eye(4)) for i in doc["scenes"][doc.get("scene", 0)].get("nodes", [])]
     while stack:
         i, parent = stack.pop()
-        world = parent @ _trs_matrix(nodes[i])
+        world = parent @ node_matrix(nodes[i])
         yield i, world
         stack.extend((c, world) for c in nodes[i].get("children", []))
 
@@ -146,76 +84,29 @@ def mesh_colors(doc: dict, mesh: int) -> list[tuple[float, ...]]:
     return out
 
 
-def schema_keys() -> tuple[set, set, set, set, set, set]:
-    """Key names REPORT_SCHEMA documents: (top level, totals, part entry, mesh entry, the
-    mesh entry's "healing", its "uv")."""
-    text = REPORT_SCHEMA
-    top_end = text.index('"totals"')
-    top = set(re.findall(r'"(\w+)":', text[:top_end])) | {"totals", "parts"}
-    totals_src = text[top_end: text.index("}", top_end)]
-    totals = set(re.findall(r'"(\w+)":', totals_src)) - {"totals"}
-    parts_start = text.index('"parts"')
-    meshes_at = text.index('"meshes"', parts_start)
-    part = set(re.findall(r'"(\w+)":', text[parts_start:meshes_at])) - {"parts"}
-    part |= {"meshes"}
-    part -= {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "images", "json", "total", "read", "sew",
-             "mesh", "measure", "weld", "uv", "lod", "write"}
-    mesh_src = text[meshes_at: text.index("]", meshes_at)]
-    mesh_src, healing_src = mesh_src.split("{", 1)[1].split('"healing"', 1)
-    healing_src, uv_src = healing_src.split('"uv"', 1)
-    mesh = set(re.findall(r'"(\w+)"', mesh_src)) | {"healing", "uv"}
-    healing = set(re.findall(r'"(\w+)"', healing_src))
-    uv = set(re.findall(r'"(\w+)"', uv_src))
-    return top, totals, part, mesh, healing, uv
-
-
 def check_report_schema(report: dict) -> None:
-    """Every key REPORT_SCHEMA names is present (ok entries: all of them) with its type."""
-    top, totals, part_keys, mesh_keys, healing_keys, uv_keys = schema_keys()
-    assert {"prep_version", "settings", "totals", "parts"} <= top  # the parser itself works
-    assert {"source", "status", "error", "max_deviation_mm", "bytes", "meshes"} <= part_keys
-    assert {"name", "triangles", "guarantee", "faces_unmeasured", "message"} <= mesh_keys
-    assert top <= set(report), top - set(report)
+    """report.json against prep/schema/report.schema.json (every key written is one the
+    schema names, with its type; ok entries have all of theirs), and the facts a schema
+    cannot state: totals that add up, sizes that are the files' own, sums over meshes."""
+    jsonschema.Draft202012Validator(REPORT_SCHEMA).validate(report)
     assert report["prep_version"] == __version__
-    assert isinstance(report["settings"], dict)
-    assert totals <= set(report["totals"]), totals - set(report["totals"])
     t = report["totals"]
     assert t["files"] == len(report["parts"])
     assert t["ok"] + t["failed"] == t["files"]
     assert t["ok"] == sum(p["status"] == "ok" for p in report["parts"])
     assert t["triangles"] == sum(p.get("triangles") or 0 for p in report["parts"])
     for p in report["parts"]:
-        assert p["status"] in ("ok", "failed"), p["status"]
-        for key in ("source", "output", "status", "error"):
-            assert key in p, (key, p["source"])
         if p["status"] != "ok":
-            assert p["output"] is None
-            assert isinstance(p["error"], str) and p["error"]
+            assert p["error"], p["source"]
             continue
-        missing = part_keys - set(p)
-        assert not missing, f"{p['source']}: missing {sorted(missing)}"
-        assert p["error"] is None
-        assert p["format"] in ("step", "iges")
-        assert p["guarantee"] in GUARANTEES
-        assert isinstance(p["triangles"], int) and isinstance(p["triangles_drawn"], int)
         assert p["triangles_drawn"] >= p["triangles"] > 0
         for k in ("max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "model_tolerance_mm",
                   "open_edge_length_mm", "seconds"):
             assert isinstance(p[k], float) and math.isfinite(p[k]) and p[k] >= 0, (k, p[k])
         assert p["p99_deviation_mm"] <= p["max_deviation_mm"]
-        assert set(p["bytes"]) >= {"POSITION", "NORMAL", "indices", "json", "total"}
-        assert set(p["seconds_by_stage"]) >= {"read", "sew", "mesh", "measure", "weld", "uv", "write"}
         assert os.path.getsize(p["output"]) == p["bytes"]["total"]
         assert p["meshes"], p["source"]
-        for m in p["meshes"]:
-            missing = mesh_keys - set(m)
-            assert not missing, f"{p['source']} mesh {m.get('name')}: missing {sorted(missing)}"
-            assert m["guarantee"] in GUARANTEES
-            assert m["instances"] >= 1
-            missing = healing_keys - set(m["healing"])
-            assert not missing, f"{p['source']} mesh {m.get('name')} healing: missing {sorted(missing)}"
-            missing = uv_keys - set(m["uv"])
-            assert not missing, f"{p['source']} mesh {m.get('name')} uv: missing {sorted(missing)}"
+        assert all(m["instances"] >= 1 for m in p["meshes"])
         assert sum(m["triangles"] for m in p["meshes"]) == p["triangles"]
         assert sum(m["triangles"] * m["instances"] for m in p["meshes"]) == p["triangles_drawn"]
 
@@ -244,31 +135,22 @@ def leftovers(out_dir: Path) -> list[str]:
 # --------------------------------------------------------------------------- (a) wheel assembly
 
 
-@pytest.fixture(scope="module")
-def wheels(tmp_path_factory):
-    out = tmp_path_factory.mktemp("wheels")
-    code = main(["batch", str(SAMPLES / "wheel_assembly.step"), "-o", str(out), "--tolerance", COARSE,
-                 "-q"])
-    glb = out / "wheel_assembly.glb"
-    report = json.loads((out / "report.json").read_text(encoding="utf-8")) \
-        if (out / "report.json").exists() else None
-    doc = read_glb(glb)[0] if glb.exists() else None
-    return {"code": code, "out": out, "glb": glb, "report": report, "doc": doc}
+# conftest.batch_wheels: `prep batch wheel_assembly.step --tolerance 0.5 -q`, once per session.
 
 
-def test_wheels_exit_and_files(wheels):
-    assert wheels["code"] == EXIT_OK, wheels["report"]
-    assert wheels["glb"].is_file()
-    assert sorted(p.name for p in wheels["out"].iterdir()) == \
+def test_wheels_exit_and_files(batch_wheels):
+    assert batch_wheels["code"] == EXIT_OK, batch_wheels["report"]
+    assert batch_wheels["glb"].is_file()
+    assert sorted(p.name for p in batch_wheels["out"].iterdir()) == \
         [".prep-cache", "report.html", "report.json", "wheel_assembly.glb"]
 
 
-def test_wheels_validate_clean(wheels, validator):
-    assert_valid(validator, [wheels["glb"]])
+def test_wheels_validate_clean(batch_wheels, validator):
+    assert_valid(validator, [batch_wheels["glb"]])
 
 
-def test_wheels_instances_share_meshes(wheels):
-    doc = wheels["doc"]
+def test_wheels_instances_share_meshes(batch_wheels):
+    doc = batch_wheels["doc"]
     by_name: dict[str, list[dict]] = {}
     for node in doc["nodes"]:
         by_name.setdefault(node.get("name", ""), []).append(node)
@@ -294,8 +176,8 @@ def test_wheels_instances_share_meshes(wheels):
     assert len(translations) == 4
 
 
-def test_wheels_colours(wheels):
-    doc = wheels["doc"]
+def test_wheels_colours(batch_wheels):
+    doc = batch_wheels["doc"]
     mesh_of = {doc["meshes"][n["mesh"]]["name"]: n["mesh"] for n in doc["nodes"] if "mesh" in n}
     # The default material rules make the rim brushed aluminium, which has its own colour
     # (aluminium's reflectance); paint and the plain tyre keep the CAD colour.
@@ -309,25 +191,25 @@ def test_wheels_colours(wheels):
             assert np.allclose(c[:3], want, atol=0.01), (name, c, want)
 
 
-def test_wheels_in_metres(wheels):
-    lo, hi = world_bbox_m(wheels["doc"])
+def test_wheels_in_metres(batch_wheels):
+    lo, hi = world_bbox_m(batch_wheels["doc"])
     size = hi - lo
     # glTF is Y-up: the CAD's Z (up) becomes +Y, its Y becomes -Z.
     assert abs(size[0] - 4.0) < 0.002, size  # 4 m long, X along the car
     assert 1.0 < size[1] < 1.5 and 1.5 < size[2] < 2.5, size
     assert abs(lo[1]) < 0.002, lo  # ground at y = 0 (the tyres touch it)
-    extras = wheels["doc"]["asset"].get("extras", {})
+    extras = batch_wheels["doc"]["asset"].get("extras", {})
     assert extras.get("unit") in ("m", "metre", "meter"), extras
 
 
-def test_wheels_report(wheels):
-    report = wheels["report"]
+def test_wheels_report(batch_wheels):
+    report = batch_wheels["report"]
     check_report_schema(report)
     assert report["totals"] == {**report["totals"], "files": 1, "ok": 1, "failed": 0}
     assert report["settings"]["chord_tolerance_mm"] == float(COARSE)
     (p,) = report["parts"]
     assert p["status"] == "ok" and p["unit"] in ("m", "metre", "meter") and p["format"] == "step"
-    assert Path(p["output"]).resolve() == wheels["glb"].resolve()
+    assert Path(p["output"]).resolve() == batch_wheels["glb"].resolve()
     assert p["tolerance_mm"] == float(COARSE)
     check_deviation(p)
     assert p["max_deviation_mm"] > 0  # it was measured
@@ -341,9 +223,9 @@ def test_wheels_report(wheels):
     assert p["open_edges"] == 0 and p["non_manifold_edges"] == 0
 
 
-def test_wheels_report_matches_glb(wheels):
+def test_wheels_report_matches_glb(batch_wheels):
     """Triangle counts in the report are the ones in the file."""
-    doc, p = wheels["doc"], wheels["report"]["parts"][0]
+    doc, p = batch_wheels["doc"], batch_wheels["report"]["parts"][0]
     stored = sum(mesh_triangles(doc, i) for i in range(len(doc["meshes"])))
     drawn = sum(mesh_triangles(doc, doc["nodes"][i]["mesh"]) for i, _ in world_nodes(doc)
                 if "mesh" in doc["nodes"][i])
@@ -354,11 +236,11 @@ def test_wheels_report_matches_glb(wheels):
         assert mesh_triangles(doc, doc["meshes"].index(mesh)) == by_name[mesh["name"]]
 
 
-def test_report_file_mode_like_glb(wheels):
+def test_report_file_mode_like_glb(batch_wheels):
     """report.json is written atomically like the GLB, and gets the same permissions
     (0666 less the umask), not the 0600 of a private temp file."""
-    glb_mode = stat.S_IMODE(wheels["glb"].stat().st_mode)
-    report_mode = stat.S_IMODE((wheels["out"] / "report.json").stat().st_mode)
+    glb_mode = stat.S_IMODE(batch_wheels["glb"].stat().st_mode)
+    report_mode = stat.S_IMODE((batch_wheels["out"] / "report.json").stat().st_mode)
     assert report_mode == glb_mode, f"report.json {report_mode:o}, GLB {glb_mode:o}"
 
 
@@ -592,10 +474,6 @@ def test_jobs_do_not_change_a_byte(tmp_path):
 # --------------------------------------------------------------------------- (f) healing
 
 
-def _report(out: Path) -> dict:
-    return json.loads((out / "report.json").read_text(encoding="utf-8"))
-
-
 def test_unsewn_patches_heal_to_their_true_boundary(tmp_path):
     """sample_cad/patches.igs: 9 loose patches. Plain (--no-sew --no-weld) every patch
     edge stays open; healed, only the quilt's outer boundary does, within 2% of the free
@@ -604,8 +482,8 @@ def test_unsewn_patches_heal_to_their_true_boundary(tmp_path):
     plain, healed = tmp_path / "plain", tmp_path / "healed"
     assert main(["batch", str(src), "-o", str(plain), "--tolerance", COARSE, "--no-sew", "--no-weld", "-q"]) == 0
     assert main(["batch", str(src), "-o", str(healed), "--tolerance", COARSE, "-q"]) == 0
-    (a,), (b,) = _report(plain)["parts"], _report(healed)["parts"]
-    check_report_schema(_report(healed))
+    (a,), (b,) = read_report(plain)["parts"], read_report(healed)["parts"]
+    check_report_schema(read_report(healed))
     h = b["meshes"][0]["healing"]
     assert h["sewn"] and not h["sew_bound_hit"] and b["sew_bound_hit"] is None
     boundary = h["brep_free_length_mm"]
@@ -626,7 +504,7 @@ def test_sewing_face_bound_is_reported(tmp_path):
     out = tmp_path / "out"
     assert main(["batch", str(SAMPLES / "patches.igs"), "-o", str(out), "-c", str(cfg),
                  "--tolerance", COARSE, "-q"]) == 0
-    (p,) = _report(out)["parts"]
+    (p,) = read_report(out)["parts"]
     h = p["meshes"][0]["healing"]
     assert h["sew_bound_hit"] and not h["sewn"]
     assert p["sew_bound_hit"] and "max_faces" in p["sew_bound_hit"][0], p["sew_bound_hit"]
@@ -634,7 +512,7 @@ def test_sewing_face_bound_is_reported(tmp_path):
     # The summary under the table says so too, one line.
     from prep.report.summary import summary_table
 
-    notes = [ln for ln in summary_table(_report(out)).splitlines() if ln.startswith("note:")]
+    notes = [ln for ln in summary_table(read_report(out)).splitlines() if ln.startswith("note:")]
     assert notes == ["note: patches.igs: not sewn: face count over max_faces (9 > 3)"], notes
 
 
@@ -643,7 +521,7 @@ def test_closed_parts_weld_closed_with_hard_edges(tmp_path):
     moved, and its sharp edges keep split normals (crease splits > 0)."""
     out = tmp_path / "out"
     assert main(["batch", str(SAMPLES / "rim.step"), "-o", str(out), "--tolerance", COARSE, "-q"]) == 0
-    (p,) = _report(out)["parts"]
+    (p,) = read_report(out)["parts"]
     assert p["open_edges"] == 0 and p["non_manifold_edges"] == 0
     h = p["meshes"][0]["healing"]
     assert h["sew_skipped"] == "no free edges" and not h["sew_bound_hit"]
@@ -655,9 +533,7 @@ def test_closed_parts_weld_closed_with_hard_edges(tmp_path):
 
 
 def _primitives(path):
-    data = Path(path).read_bytes()
-    jlen = struct.unpack_from("<I", data, 12)[0]
-    doc = json.loads(data[20:20 + jlen].decode("utf-8"))
+    doc, _ = read_glb(path)
     return [p for m in doc.get("meshes", []) for p in m["primitives"]]
 
 
@@ -675,7 +551,7 @@ def test_materials_decide_texcoords_and_tangents(tmp_path, validator):
     out = tmp_path / "out"
     srcs = [str(SAMPLES / n) for n in ("rim.step", "body_panel.step", "patches.igs")]
     assert main(["batch", *srcs, "-o", str(out), "-c", str(cfg), "--tolerance", COARSE, "-q"]) == 0
-    report = _report(out)
+    report = read_report(out)
     check_report_schema(report)
     by = {Path(p["source"]).name: p for p in report["parts"]}
     expect = {"rim.step": "surface_u", "body_panel.step": "atlas", "patches.igs": None}

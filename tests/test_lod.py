@@ -11,14 +11,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SAMPLES, assert_valid, read_glb
 
 from prep.pipeline import convert_file
 from prep.config.settings import Settings
 from prep.mesh.lod import build_lods
 from prep.mesh.edges import edge_stats
-from tests.test_batch import assert_valid, read_glb, validator  # noqa: F401 (fixture)
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 RATIOS = (0.5, 0.1)
 
 
@@ -29,7 +28,7 @@ def converted(tmp_path_factory):
     for name in ("wheel_assembly.step", "body_panel.step"):
         glb = out / (Path(name).stem + ".glb")
         entry = convert_file(str(SAMPLES / name), str(glb),
-                             Settings(chord_tolerance_mm=0.5, lods=RATIOS, material="plain"))
+                             Settings.from_options(chord_tolerance_mm=0.5, lods=RATIOS, material="plain"))
         assert entry["status"] == "ok", entry["error"]
         res[name] = (glb, entry)
     return res
@@ -56,9 +55,9 @@ def test_open_boundaries_and_vertices_are_kept(tmp_path):
     from prep.kernel.read import read_cad
 
     model = read_cad(SAMPLES / "body_panel.step")
-    s = Settings(chord_tolerance_mm=0.5)
-    info = sew_prototype(model.prototypes[0], s, model.max_edge_tolerance_mm)
-    part, _ = mesh_and_heal(info, s, face_presets(info["proto"], ("body_panel",), s))
+    s = Settings.from_options(chord_tolerance_mm=0.5)
+    sewn = sew_prototype(model.prototypes[0], s, model.max_edge_tolerance_mm)
+    part = mesh_and_heal(sewn, s, face_presets(sewn.proto, ("body_panel",), s)).part
     full = edge_stats(part.positions, part.triangles, 1e-6)
     assert full.open_edges > 0
     for level, lv in build_lods(part, RATIOS):

@@ -1,8 +1,9 @@
 """Convert many CAD files, each in a worker process, into GLB files and one report.
 
 In:  CAD file paths, an output directory, a `prep.config.settings.Settings`.
-Out: OUT/<name>.glb per converted file and OUT/report.json (schema in `REPORT_SCHEMA`),
-     all written atomically; a failed file gets a report entry with its error and no GLB.
+Out: OUT/<name>.glb per converted file and OUT/report.json (`prep.report.records.Report`;
+     its JSON Schema is prep/schema/report.schema.json), all written atomically; a failed
+     file gets a report entry with its error and no GLB.
 Units: mm in the report (deviations, lengths), seconds for times, bytes for sizes.
 
 Each file runs in a separate process (`prep.jobs.worker`, or `prep.jobs.cluster` on Dask);
@@ -17,7 +18,6 @@ import multiprocessing
 import os
 import re
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -25,62 +25,6 @@ import numpy as np
 from prep import __version__
 from prep.atomic import write_atomically
 from prep.errors import PrepError
-
-REPORT_SCHEMA = """report.json:
-{
-  "prep_version": str, "settings": {...the Settings in effect...},
-  "totals": {"files": int, "ok": int, "failed": int, "cached": int (unchanged since the last
-             run, not converted again), "triangles": int, "xatlas_seconds": float,
-             "uv_fallbacks": int, "seconds": float},
-  "parts": [ one entry per input file:
-    {"source": path, "output": path of the .glb (or .gltf) or null, "status": "ok" | "failed",
-     "error": one-line message or null, "cached": bool (this entry is the last run's: the
-         input, the settings and prep are unchanged, and so is the output),
-     "triangles": int (stored, each prototype once), "triangles_drawn": int (with instances),
-     "max_deviation_mm": float (measured on the written mesh: the triangles healing changed
-         are measured again), "p99_deviation_mm": float (worst prototype's p99),
-     "tolerance_mm": float (requested), "model_tolerance_mm": float (file's worst edge tolerance),
-     "guarantee": "met" | "model_tolerance" | "budget_triangles" | "budget_time" | "rounds" | "stalled" | "off",
-     "open_edges": int, "open_edge_length_mm": float (after healing),
-     "open_edges_before": int, "open_edge_length_before_mm": float (the mesh before healing,
-         after sewing), "crack_length_mm": float or null (open length off the B-rep's free
-         boundary: cracks left), "non_manifold_edges": int,
-     "tjunctions_fixed": int, "degenerate_removed": int,
-     "sew_bound_hit": null or [why sewing was skipped: face count or time bound],
-     "xatlas_seconds": float (all parts), "uv_fallbacks": int (parts that fell back to surface UVs),
-     "unit": file's length unit, "format": "step" | "iges",
-     "material": the preset that replaced the material rules (--material), or null,
-     "materials": [preset names the faces got, sorted],
-     "bytes": {"POSITION": int, "NORMAL": int, "TEXCOORD_0": int, "TANGENT": int, "indices": int,
-               "images": int (embedded PNG textures), "json": int, "total": int (file size;
-               .gltf + .bin together)},
-     "seconds": float,
-     "validation": null, or with validate_gltf: {errors, warnings, infos, codes} from the
-         Khronos glTF-Validator, or {skipped: why} where it is not installed,
-     "preview": null, or with preview_images the PNG's path (null and a preview_error if
-         the renderer failed),
-     "seconds_by_stage": {"read": s, "sew": s, "mesh": s, "measure": s, "weld": s, "uv": s, "lod": s,
-                          "write": s},
-     "meshes": [per prototype: {"name", "materials" (its faces' presets), "lods" (per level: ratio,
-                triangles, hausdorff_mm to the full mesh, screen_coverage, seconds), "triangles", "instances", "max_deviation_mm",
-                "mesh_max_deviation_mm", "p99_deviation_mm", "tolerance_mm", "guarantee",
-                "faces", "faces_refined", "faces_over", "faces_unmeasured",
-                "faces_area_mismatch" (faces whose mesh area is unlike the trimmed face's), "open_edges",
-                "message", "healing": {"sewing_tolerance_mm", "sewn", "sew_seconds",
-                "sew_skipped", "sew_bound_hit", "brep_free_edges_before",
-                "brep_free_length_before_mm", "brep_free_edges", "brep_free_length_mm",
-                "open_edges_before", "open_length_before_mm", "open_edges_after",
-                "open_length_after_mm", "boundary_length_after_mm", "crack_length_after_mm",
-                "non_manifold_before", "non_manifold_after", "tjunctions_fixed",
-                "degenerate_removed", "holes_filled", "merged_points", "refused_merges", "crease_splits",
-                "flipped_triangles", "max_moved_mm", "triangles_changed",
-                "changed_max_deviation_mm", "remeasure_seconds", "weld_seconds"},
-                "uv": {"material", "texcoord", "tangent_source", "mode_used", "fallback",
-                "fallback_reason", "xatlas_seconds", "charts", "stretch_median", "stretch_p99",
-                "mirrored_triangles", "vertices_before", "vertices_after", "frame_errors",
-                "seconds"}}]}
-  ]
-}"""
 
 
 def output_names(files: list[Path], suffix: str = ".glb") -> list[str]:
@@ -100,31 +44,33 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
 
     Files whose content, settings and prep version match the last run's and whose outputs
     are unchanged are not converted again (`prep.jobs.cache`; `force` rebuilds them all, and
-    `settings.cache` off disables the cache). The rest run on local worker processes or,
-    with `settings.executor == "dask"` or a `settings.scheduler`, on a Dask cluster; in
+    `settings.jobs.cache` off disables the cache). The rest run on local worker processes or,
+    with `settings.jobs.executor == "dask"` or a `settings.jobs.scheduler`, on a Dask cluster; in
     both a worker that dies (a segfault inside OCCT) or runs past
-    `settings.part_timeout_s` fails its file only. `progress(entry)` is called as each file
+    `settings.jobs.part_timeout_s` fails its file only. `progress(entry)` is called as each file
     finishes, `started(source)` as each one starts on a local worker.
     """
     from prep.jobs import cache
+    from prep.report.records import Report, Totals, entry_from_dict
 
     out_dir.mkdir(parents=True, exist_ok=True)
     _remove_stale_temps(out_dir)
-    names = output_names(files, "." + settings.gltf_format)
+    names = output_names(files, "." + settings.output.gltf_format)
     results: dict[str, dict] = {}
     keys: dict[str, str | None] = {}
     contents: dict[str, str | None] = {}
     t0 = time.perf_counter()
-    timeout = float(getattr(settings, "part_timeout_s", 900.0))
+    timeout = float(settings.jobs.part_timeout_s)
 
     def finish(entry: dict) -> None:
-        entry.setdefault("cached", False)
         resolved = entry.pop("resolved_key", None)
+        # Through its record: a cache hit's JSON (keys sorted) reads like a fresh entry.
+        entry = entry_from_dict(entry).to_dict()
         # A fresh conversion, or a last-run entry the worker found still right under
         # today's overrides and rules (it then carries the resolved key): record it under
         # today's key, so the next run finds it at once.
         fresh = not entry["cached"] or resolved is not None
-        if fresh and entry.get("output") is not None and settings.cache:
+        if fresh and entry.get("output") is not None and settings.jobs.cache:
             k = keys.get(entry["source"])
             if entry["status"] == "ok" and k is not None:
                 cache.store(entry["output"], k, entry, contents.get(entry["source"]), resolved)
@@ -135,7 +81,7 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     todo = []
     for f, n in zip(files, names):
         src, out = str(f), str(out_dir / n)
-        if settings.cache:
+        if settings.jobs.cache:
             t_k = time.perf_counter()
             try:
                 keys[src], contents[src] = cache.keys(src, settings)
@@ -150,7 +96,7 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
             continue
         todo.append((src, out, settings))
 
-    if todo and (settings.executor == "dask" or settings.scheduler):
+    if todo and (settings.jobs.executor == "dask" or settings.jobs.scheduler):
         from prep.jobs.cluster import run_dask
 
         run_dask(todo, settings, jobs, timeout, finish)
@@ -159,27 +105,15 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
 
         run_local(todo, jobs, timeout, finish, started)
     parts = [results[str(f)] for f in files]
-    if getattr(settings, "preview_images", False):
+    if settings.output.preview_images:
         _write_previews(parts, out_dir, settings)
-    if getattr(settings, "validate_gltf", False):
+    if settings.output.validate_gltf:
         _validate_outputs(parts)
-    report = {
-        "prep_version": __version__,
-        "settings": _settings_dict(settings),
-        "totals": {
-            "files": len(parts),
-            "ok": sum(p["status"] == "ok" for p in parts),
-            "failed": sum(p["status"] != "ok" for p in parts),
-            "cached": sum(bool(p.get("cached")) for p in parts),
-            "triangles": int(sum(p.get("triangles") or 0 for p in parts)),
-            "xatlas_seconds": float(sum(p.get("xatlas_seconds") or 0.0 for p in parts)),
-            "uv_fallbacks": int(sum(p.get("uv_fallbacks") or 0 for p in parts)),
-            "seconds": time.perf_counter() - t0,
-        },
-        "parts": parts,
-    }
+    records = tuple(entry_from_dict(p) for p in parts)
+    report = Report(prep_version=__version__, settings=_settings_dict(settings),
+                    totals=Totals.of(records, time.perf_counter() - t0), parts=records).to_dict()
     write_json_atomic(out_dir / "report.json", report)
-    if getattr(settings, "report_html", False):
+    if settings.output.report_html:
         from prep.report.html import write_html
 
         write_html(report, out_dir / "report.html")
@@ -233,8 +167,8 @@ def _write_previews(parts: list[dict], out_dir: Path, settings) -> None:
     (out_dir / "previews").mkdir(exist_ok=True)
     ctx = multiprocessing.get_context("spawn")
     errors = ctx.Queue()
-    proc = ctx.Process(target=_render_previews, args=(todo, (settings.preview_width, settings.preview_height),
-                                                      errors))
+    size = (settings.output.preview_width, settings.output.preview_height)
+    proc = ctx.Process(target=_render_previews, args=(todo, size, errors))
     proc.start()
     proc.join(timeout=max(60.0, 10.0 * len(todo)))  # a minute, or 10 s a picture
     if proc.is_alive():
@@ -297,8 +231,8 @@ def _remove_stale_temps(out_dir: Path) -> None:
 
 def _settings_dict(settings) -> dict:
     try:
-        d = asdict(settings)
-    except TypeError:
+        d = settings.as_dict()  # flat: the keys as YAML and the CLI name them
+    except AttributeError:
         d = dict(vars(settings))
     return json.loads(json.dumps(d, default=str))
 

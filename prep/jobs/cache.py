@@ -48,10 +48,8 @@ def keys(source: str | os.PathLike, settings) -> tuple[str, str]:
     Two runs that differ only in the per-part settings may still give a file the same
     settings in effect for each of its parts, which only the worker, having read the file,
     can tell (`prep.pipeline.resolved_key`); the second key finds such a last run."""
-    import dataclasses
-
     digest = file_digest(source)
-    run_wide = dataclasses.replace(settings, overrides=(), material_rules=(), presets=())
+    run_wide = settings.with_options(overrides=(), material_rules=(), presets=())
     out = []
     for name, s in (("settings", settings), ("run_wide", run_wide)):
         payload = {"input": digest, name: s.key(), "prep": __version__}
@@ -92,7 +90,7 @@ def find(output: str | os.PathLike, cache_key: str, content: str) -> tuple[dict 
     near = not exact and content is not None and record.get("content_key") == content \
         and bool(record.get("resolved"))
     entry = record.get("entry")
-    if not (exact or near) or not isinstance(entry, dict):
+    if not (exact or near) or not _readable(entry):
         return None, None
     files = record.get("outputs", {})
     for path in outputs_of(output):
@@ -100,6 +98,18 @@ def find(output: str | os.PathLike, cache_key: str, content: str) -> tuple[dict 
         if not path.is_file() or want is None or want != file_digest(path):
             return None, None
     return (entry, None) if exact else (None, {"resolved": record["resolved"], "entry": entry})
+
+
+def _readable(entry) -> bool:
+    """Whether a stored entry still reads as a report record (`prep.report.records`): one
+    that does not is rebuilt rather than reported."""
+    from prep.report.records import entry_from_dict
+
+    try:
+        entry_from_dict(entry)
+    except ValueError:
+        return False
+    return True
 
 
 def store(output: str | os.PathLike, cache_key: str, entry: dict, content: str | None = None,

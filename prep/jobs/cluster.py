@@ -17,7 +17,7 @@ from prep.pipeline import convert_file
 
 
 def run_dask(tasks: list[tuple], settings, jobs: int, timeout: float, finish) -> None:
-    """Run `tasks` on a Dask distributed cluster: `settings.scheduler`, or a local cluster
+    """Run `tasks` on a Dask distributed cluster: `settings.jobs.scheduler`, or a local cluster
     of `jobs` single-threaded worker processes. Each task converts in a worker process of
     its own inside the Dask worker (`dask_task`), so a crash or hang in OCCT costs that
     file, as locally, and not a Dask worker."""
@@ -29,11 +29,11 @@ def run_dask(tasks: list[tuple], settings, jobs: int, timeout: float, finish) ->
     with dask.config.set({"distributed.worker.daemon": False}):
         cluster = None
         try:
-            if settings.scheduler:
+            if settings.jobs.scheduler:
                 try:
-                    client = Client(settings.scheduler, timeout=30)
+                    client = Client(settings.jobs.scheduler, timeout=30)
                 except (OSError, TimeoutError) as err:
-                    raise PrepError(f"cannot reach the Dask scheduler {settings.scheduler} ({err})") from None
+                    raise PrepError(f"cannot reach the Dask scheduler {settings.jobs.scheduler} ({err})") from None
             else:
                 cluster = LocalCluster(n_workers=max(1, min(jobs, len(tasks))), threads_per_worker=1,
                                        processes=True, dashboard_address=None)

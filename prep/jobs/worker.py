@@ -31,7 +31,7 @@ def worker_main(conn) -> None:
             return  # the parent is gone (a Dask worker shut down): nothing left to do
         if task is None:
             return
-        limit_memory(getattr(task[2], "memory_limit_mb", None))
+        limit_memory(task[2].jobs.memory_limit_mb)
         try:
             entry = convert_file(*task)
         except MemoryError:  # raised outside convert_file's own handler (while reporting)
@@ -110,7 +110,10 @@ class Slot:
 
 
 def failed_entry(src: str, error: str, seconds: float | None) -> dict:
-    return {"source": src, "output": None, "status": "failed", "error": error, "seconds": seconds}
+    """The report entry of a file whose worker gave no result (`WorkerFailure`)."""
+    from prep.report.records import WorkerFailure
+
+    return WorkerFailure(source=src, error=error, seconds=seconds).to_dict()
 
 
 def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=None,
@@ -143,7 +146,7 @@ def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=Non
                         entry = slot.conn.recv()
                     except (EOFError, OSError):
                         code = slot.proc.exitcode if slot.proc else None
-                        limit = getattr(slot.task[2], "memory_limit_mb", None)
+                        limit = slot.task[2].jobs.memory_limit_mb
                         slot.kill()
                         why = (f"; memory_limit_mb is {limit:g}, so it may have run out of memory"
                                if limit else "")

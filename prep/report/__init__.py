@@ -1,2 +1,3 @@
-"""What a run says: the summary table and report.html.
+"""What a run says: the typed records of report.json (and its schema), the summary table
+and report.html.
 """

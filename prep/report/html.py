@@ -1,7 +1,7 @@
 """report.html: the batch report as one page a person reads in a browser.
 
-In:  the report dict that `prep.jobs.batch.run_batch` writes as report.json (schema in
-     `prep.jobs.batch.REPORT_SCHEMA`), the output directory (for preview thumbnails in
+In:  the report dict that `prep.jobs.batch.run_batch` writes as report.json (schema:
+     prep/schema/report.schema.json), the output directory (for preview thumbnails in
      OUT/previews/<output stem>.png, where the run made them) and, when it exists, the
      speed/accuracy plot of `bench/tradeoff.py`.
 Out: OUT/report.html, self-contained (thumbnails and the plot embedded as data URIs, so the
