@@ -1,6 +1,7 @@
 # The nightly conversion: every CAD file in sample_cad/ to glTF in out/.
-# Schema and precedence: see the docstring of prep/config.py. Paths are relative to this
-# file, so the job runs the same from any working directory.
+# Schema and precedence: README.md's "Settings" table (generated from prep/config/table.py)
+# and the docstring of prep/config/yaml_file.py. Paths are relative to this file, so the job
+# runs the same from any working directory.
 #
 #   prep nightly configs/nightly.yaml                   # the default profile (review)
 #   prep nightly configs/nightly.yaml --profile final   # a release build
@@ -39,7 +40,7 @@ tessellation:
 healing:
   # Designers' surface models arrive as loose patches; sewing makes coincident edges one
   # edge, meshed once, so no crack opens there. null: derived per part from its size and
-  # the file's own tolerance (prep/heal.py, default_sewing_tolerance).
+  # the file's own tolerance (prep/kernel/sew.py, default_sewing_tolerance).
   sew: true
   sewing_tolerance_mm: null
   # Sewing time grows faster than the face count: bound it, and report parts that hit it.
@@ -52,7 +53,7 @@ healing:
 
 uv:
   # Only parts whose material samples a texture get UVs and tangents.
-  uv_mode: null          # the material's choice (prep/materials.py)
+  uv_mode: null          # the material's choice (prep/materials/presets.py)
   mm_per_repeat: 100     # one texture repeat per 100 mm on every part
   atlas_resolution: 1024
   atlas_padding: 2
@@ -71,14 +72,14 @@ overrides:
     chord_tolerance_mm: 0.2
     max_edge_length_mm: null
 
-# Which material each face gets (prep/materials.py has the presets: brushed_aluminium,
+# Which material each face gets (prep/materials/presets.py has the presets: brushed_aluminium,
 # metallic_paint, chrome, plastic, glass, rubber, plain). The first rule that matches
 # wins; a rule's conditions (name, color, layer) must all hold. Names are globs against the
 # part's name and the names of the nodes that place it, case-insensitive; colours are the
 # CAD colour as sRGB '#rrggbb'; layers are the CAD layers (IGES levels by number).
 materials:
   presets:
-    # Your own: any preset field over a base preset (see prep/materials.py, Preset).
+    # Your own: any preset field over a base preset (see prep/materials/presets.py, Preset).
     tyre_rubber: {base: rubber, roughness: 0.85}
   rules:
     # Rims are brushed aluminium: the NDF shader, tangents along the turning direction.

@@ -43,7 +43,12 @@ def _imports(path: Path) -> set[str]:
 def _layout_rows() -> list[str]:
     text = (REPO / "README.md").read_text(encoding="utf-8")
     section = text.split("## Layout", 1)[1].split("\n## ", 1)[0]
-    return re.findall(r"^\| `([^`]+)`", section, flags=re.M)
+    rows = []
+    for line in section.splitlines():
+        cells = line.split("|")
+        if len(cells) > 2 and "`" in cells[1]:
+            rows.extend(re.findall(r"`([^`]+)`", cells[1]))
+    return rows
 
 
 def test_readme_layout_table_matches_the_tree():
@@ -56,8 +61,8 @@ def test_readme_layout_table_matches_the_tree():
         rel = mod.relative_to(REPO).as_posix()
         if mod.name == "__init__.py":
             rel = mod.parent.relative_to(REPO).as_posix() + "/"
-            if rel == "prep/" or rel in listed:
-                continue
+            if rel == "prep/" or any(r.startswith(rel) for r in listed):
+                continue  # a package whose modules are listed
         folders = {r for r in listed if r.endswith("/")}
         assert rel in listed or any(rel.startswith(f) for f in folders - {"prep/"}), \
             f"{rel} is not in README.md's Layout table"
