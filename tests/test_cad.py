@@ -15,32 +15,21 @@ import gzip
 import random
 import re
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import PANEL, PATCHES, RIM, WHEELS
+from OCP.BRepBndLib import BRepBndLib
+from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeEdge
+from OCP.Bnd import Bnd_Box
+from OCP.gp import gp_Pnt
+from OCP.IFSelect import IFSelect_ReturnStatus
+from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # lets `pytest tests/test_cad.py` run from anywhere
-    sys.path.insert(0, str(REPO))
-
-from OCP.BRepBndLib import BRepBndLib  # noqa: E402
-from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeEdge  # noqa: E402
-from OCP.Bnd import Bnd_Box  # noqa: E402
-from OCP.gp import gp_Pnt  # noqa: E402
-from OCP.IFSelect import IFSelect_ReturnStatus  # noqa: E402
-from OCP.STEPControl import STEPControl_AsIs, STEPControl_Writer  # noqa: E402
-
-from prep.kernel.formats import find_cad_files, sniff_format  # noqa: E402
-from prep.kernel.read import decode_name, read_cad  # noqa: E402
-from prep.errors import CadReadError, PrepError  # noqa: E402
-
-SAMPLES = REPO / "sample_cad"
-RIM = SAMPLES / "rim.step"
-PATCHES = SAMPLES / "patches.igs"
-WHEELS = SAMPLES / "wheel_assembly.step"
-PANEL = SAMPLES / "body_panel.step"
+from prep.kernel.formats import find_cad_files, sniff_format
+from prep.kernel.read import decode_name, read_cad
+from prep.errors import CadReadError, PrepError
 
 # A syntactically valid AP214 header; DATA sections are appended by the tests.
 STEP_HEADER = (
@@ -253,29 +242,29 @@ def test_truncated_step_keeps_header_and_is_still_refused(tmp_path):
 # --------------------------------------------------------------------------- content over extension
 
 
-def test_iges_named_step_reads_as_iges(tmp_path):
+def test_iges_named_step_reads_as_iges(tmp_path, sample_model):
     path = tmp_path / "x.step"
     shutil.copyfile(PATCHES, path)
     assert sniff_format(path) == "iges"
     model = read_cad(path)
-    ref = read_cad(PATCHES)
+    ref = sample_model(PATCHES.name)
     assert model.format == "iges"
     assert model.unit in ("in", "inch")
     assert n_faces(model) == n_faces(ref) == 9
     assert np.allclose(world_size_mm(model)[:2], [600, 600], atol=0.5)
 
 
-def test_step_named_iges_reads_as_step(tmp_path):
+def test_step_named_iges_reads_as_step(tmp_path, sample_model):
     path = tmp_path / "x.igs"
     shutil.copyfile(RIM, path)
     assert sniff_format(path) == "step"
     model = read_cad(path)
     assert model.format == "step"
-    assert n_faces(model) == n_faces(read_cad(RIM)) > 0
+    assert n_faces(model) == n_faces(sample_model(RIM.name)) > 0
     assert np.allclose(world_size_mm(model), [430, 430, 200], atol=0.5)
 
 
-def test_comment_before_header_reads(tmp_path):
+def test_comment_before_header_reads(tmp_path, sample_model):
     """A /* comment */ (even several lines, mentioning the header keyword) before
     ISO-10303-21; is legal Part 21 and some exporters write one."""
     path = tmp_path / "commented.step"
@@ -283,18 +272,18 @@ def test_comment_before_header_reads(tmp_path):
     assert sniff_format(path) == "step"
     model = read_cad(path)
     assert model.format == "step"
-    assert n_faces(model) == n_faces(read_cad(RIM))
+    assert n_faces(model) == n_faces(sample_model(RIM.name))
     assert np.allclose(world_size_mm(model), [430, 430, 200], atol=0.5)
 
 
 @pytest.mark.parametrize("source, name", [(RIM, "rim.step.gz"), (RIM, "rim_packed.step"),
                                           (PATCHES, "patches.igs.gz")])
-def test_gzip_reads(tmp_path, source, name):
+def test_gzip_reads(tmp_path, sample_model, source, name):
     path = tmp_path / name
     path.write_bytes(gzip.compress(source.read_bytes(), mtime=0))
     assert sniff_format(path) == "gzip"
     model = read_cad(path)
-    ref = read_cad(source)
+    ref = sample_model(source.name)
     assert model.source == str(path)
     assert model.format == ref.format
     assert model.unit == ref.unit
@@ -302,11 +291,11 @@ def test_gzip_reads(tmp_path, source, name):
     assert np.allclose(world_size_mm(model), world_size_mm(ref), atol=1e-6)
 
 
-def test_crlf_line_endings_read(tmp_path):
+def test_crlf_line_endings_read(tmp_path, sample_model):
     path = tmp_path / "crlf.step"
     path.write_bytes(RIM.read_bytes().replace(b"\n", b"\r\n"))
     model = read_cad(path)
-    assert n_faces(model) == n_faces(read_cad(RIM))
+    assert n_faces(model) == n_faces(sample_model(RIM.name))
 
 
 # --------------------------------------------------------------------------- names
@@ -379,8 +368,8 @@ def test_step_names_in_cp1251_and_utf8_come_back(tmp_path):
 # --------------------------------------------------------------------------- units
 
 
-def test_metre_file_reads_in_mm():
-    model = read_cad(WHEELS)
+def test_metre_file_reads_in_mm(sample_model):
+    model = sample_model(WHEELS.name)
     assert model.format == "step"
     assert model.unit in ("m", "metre", "meter")
     size = world_size_mm(model)
@@ -388,8 +377,8 @@ def test_metre_file_reads_in_mm():
     assert 1500 < size[1] < 2500 and 1000 < size[2] < 1500, size
 
 
-def test_inch_file_reads_in_mm():
-    model = read_cad(PATCHES)
+def test_inch_file_reads_in_mm(sample_model):
+    model = sample_model(PATCHES.name)
     assert model.format == "iges"
     assert model.unit in ("in", "inch")
     size = world_size_mm(model)
@@ -398,8 +387,8 @@ def test_inch_file_reads_in_mm():
 
 
 @pytest.mark.parametrize("path, size", [(RIM, (430, 430, 200)), (PANEL, (1200, 800, None))])
-def test_mm_file_reads_in_mm(path, size):
-    model = read_cad(path)
+def test_mm_file_reads_in_mm(sample_model, path, size):
+    model = sample_model(path.name)
     assert model.unit in ("mm", "millimetre", "millimeter")
     got = world_size_mm(model)
     for g, want in zip(got, size):
@@ -407,9 +396,9 @@ def test_mm_file_reads_in_mm(path, size):
             assert abs(g - want) < 0.5, got
 
 
-def test_wheel_assembly_structure():
+def test_wheel_assembly_structure(sample_model):
     """Instancing survives reading: 3 prototypes, 4 nodes each for rim and tyre."""
-    model = read_cad(WHEELS)
+    model = sample_model(WHEELS.name)
     protos = {p.name: i for i, p in enumerate(model.prototypes)}
     assert set(protos) == {"body", "rim", "tyre"}
     leaves = {n.name: n.part for n in model.nodes if n.part is not None}

@@ -28,34 +28,22 @@ Skipped when the corpus is not beside the checkout.
 
 from __future__ import annotations
 
-import json
 import os
 import re
-import shutil
-import struct
-import sys
 import time
 from pathlib import Path
 
 import pytest
-
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # lets `pytest tests/test_corpus.py` run from anywhere
-    sys.path.insert(0, str(REPO))
-
-CORPUS = REPO.parent / "shared" / "cad_corpus"
+from conftest import CORPUS, corpus_missing, read_glb
 
 pytestmark = [pytest.mark.corpus, pytest.mark.slow]
 
-if not CORPUS.is_dir():
-    pytest.skip("../shared/cad_corpus not found: corpus tests need the shared data beside the "
-                "checkout", allow_module_level=True)
+if corpus_missing():
+    pytest.skip(corpus_missing(), allow_module_level=True)
 
-from prep.gltf import validate  # noqa: E402
 from prep.jobs.batch import run_batch  # noqa: E402
 from prep.kernel.formats import CAD_SUFFIXES, find_cad_files  # noqa: E402
 from prep.config.settings import Settings  # noqa: E402
-from prep.errors import PrepError  # noqa: E402
 
 # The finest tolerance that keeps this module under ~10 minutes on 2 cores (table above).
 CORPUS_TOLERANCE_MM = float(os.environ.get("PREP_CORPUS_TOLERANCE_MM", "0.2"))
@@ -113,37 +101,13 @@ def corpus(tmp_path_factory):
     # Brushed aluminium on every part: surface UVs and exact-surface tangents for the
     # whole corpus (the atlas and MikkTSpace paths are tested on shapes and the rim; an
     # atlas of every corpus part would cost minutes).
-    settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
-                        part_timeout_s=PART_TIMEOUT_S, material="brushed_aluminium")
+    settings = Settings.from_options(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
+                                     part_timeout_s=PART_TIMEOUT_S, material="brushed_aluminium")
     t0 = time.perf_counter()
     report = run_batch(files, out, settings, jobs=JOBS)
     seconds = time.perf_counter() - t0
     entries = {_rel(p["source"]): p for p in report["parts"]}
     return {"files": files, "report": report, "entries": entries, "out": out, "seconds": seconds}
-
-
-@pytest.fixture(scope="session")
-def validator():
-    if shutil.which("node") is None:
-        pytest.skip("node is not on PATH; the Khronos glTF validator needs Node.js")
-    if not validate.validator_available():
-        try:
-            validate.install_validator()
-        except PrepError as e:
-            pytest.fail(f"{e}\nInstall it by hand, from {REPO}: {validate.INSTALL_COMMAND}")
-        problem = validate.validator_problem()
-        if problem:
-            pytest.fail(problem)
-    return validate.validate_gltf
-
-
-def read_glb_json(path) -> dict:
-    data = Path(path).read_bytes()
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    assert magic == 0x46546C67 and version == 2 and length == len(data)
-    jlen, jtype = struct.unpack_from("<II", data, 12)
-    assert jtype == 0x4E4F534A
-    return json.loads(data[20:20 + jlen].decode("utf-8"))
 
 
 def ok_entry(corpus, rel: str) -> dict:
@@ -243,7 +207,7 @@ def test_deviation_guarantee(corpus):
 
 def test_cyrillic_names(corpus):
     for rel, wanted in ((RUSSIAN, RUSSIAN_NAMES), (VALVE, {VALVE_NAME})):
-        doc = read_glb_json(ok_entry(corpus, rel)["output"])
+        doc, _ = read_glb(ok_entry(corpus, rel)["output"])
         names = {n.get("name", "") for n in doc.get("nodes", [])}
         cyrillic = {n for n in names if any("\u0400" <= c <= "\u04ff" for c in n)}
         assert cyrillic, f"{rel}: no Cyrillic node names in {sorted(names)}"
@@ -317,8 +281,8 @@ def crack_plain(tmp_path_factory):
     meshing, vertices merged only where they coincide. {relative path: report entry}."""
     files = [CORPUS / rel for rel in CRACK_SUBSET]
     out = tmp_path_factory.mktemp("crack_plain")
-    settings = Settings(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
-                        part_timeout_s=PART_TIMEOUT_S, sew=False, weld=False)
+    settings = Settings.from_options(chord_tolerance_mm=CORPUS_TOLERANCE_MM, jobs=JOBS,
+                                     part_timeout_s=PART_TIMEOUT_S, sew=False, weld=False)
     report = run_batch(files, out, settings, jobs=JOBS)
     return {_rel(p["source"]): p for p in report["parts"]}
 

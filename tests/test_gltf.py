@@ -2,7 +2,7 @@
 
 In:  small synthetic Scenes built by hand with numpy (mm, linear RGBA).
 Out: real .glb files in tmp_path, checked by the real Khronos glTF-Validator (node) and by
-     reading them back with the small GLB parser below (float64 node transforms).
+     reading them back with conftest.read_glb (float64 node transforms).
 Units: scenes in mm; glTF read back in metres and compared in mm.
 
 The validator is installed into <repo>/.tools on first use when node is present; the
@@ -13,23 +13,17 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import struct
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # lets `pytest tests/test_gltf.py` run from anywhere
-    sys.path.insert(0, str(REPO))
+from conftest import node_matrix, read_glb
 
 from prep import __version__
-from prep.gltf import validate  # noqa: E402
-from prep.errors import PrepError  # noqa: E402
-from prep.gltf.write import write_glb  # noqa: E402
-from prep.mesh.part import Node, Part, Scene  # noqa: E402
+from prep.gltf import validate
+from prep.errors import PrepError
+from prep.gltf.write import write_glb
+from prep.mesh.part import Node, Part, Scene
 
 GREY = (0.8, 0.8, 0.8, 1.0)
 RED = (1.0, 0.0, 0.0, 1.0)
@@ -38,23 +32,7 @@ BLUE = (0.1, 0.2, 0.9, 1.0)
 GLASS = (0.6, 0.8, 1.0, 0.25)
 
 
-# --------------------------------------------------------------------------- fixtures
-
-
-@pytest.fixture(scope="session")
-def validator():
-    """`validate_gltf`, installing the pinned validator into .tools once if it is missing."""
-    if shutil.which("node") is None:
-        pytest.skip("node is not on PATH; the Khronos glTF validator needs Node.js")
-    if not validate.validator_available():
-        try:
-            validate.install_validator()
-        except PrepError as e:
-            pytest.fail(f"{e}\nInstall it by hand, from {REPO}: {validate.INSTALL_COMMAND}")
-        problem = validate.validator_problem()
-        if problem:
-            pytest.fail(problem)
-    return validate.validate_gltf
+# --------------------------------------------------------------------------- validator
 
 
 def assert_clean(validator, path, allow=()):
@@ -163,22 +141,6 @@ def single(part, matrix=None, name="instance") -> Scene:
 # --------------------------------------------------------------------------- reading back
 
 
-def read_glb(path):
-    data = Path(path).read_bytes()
-    magic, version, length = struct.unpack_from("<III", data, 0)
-    assert magic == 0x46546C67 and version == 2 and length == len(data)
-    json_len, json_type = struct.unpack_from("<II", data, 12)
-    assert json_type == 0x4E4F534A and json_len % 4 == 0
-    doc = json.loads(data[20:20 + json_len].decode("utf-8"))
-    binary = b""
-    if 20 + json_len < len(data):
-        bin_len, bin_type = struct.unpack_from("<II", data, 20 + json_len)
-        assert bin_type == 0x004E4942
-        binary = data[28 + json_len:28 + json_len + bin_len]
-        assert len(binary) == bin_len and doc["buffers"][0]["byteLength"] <= bin_len
-    return doc, binary
-
-
 def accessor(doc, binary, index):
     acc = doc["accessors"][index]
     view = doc["bufferViews"][acc["bufferView"]]
@@ -188,20 +150,6 @@ def accessor(doc, binary, index):
     assert start % 4 == 0
     arr = np.frombuffer(binary, dtype=dtype, count=acc["count"] * width, offset=start)
     return arr.reshape(-1, width) if width > 1 else arr
-
-
-def node_matrix(node) -> np.ndarray:
-    """4x4 float64, metres, from a glTF node."""
-    if "matrix" in node:
-        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
-    x, y, z, w = node.get("rotation", (0.0, 0.0, 0.0, 1.0))
-    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-    m = np.eye(4)
-    m[:3, :3] = r * np.asarray(node.get("scale", (1.0, 1.0, 1.0)))
-    m[:3, 3] = node.get("translation", (0.0, 0.0, 0.0))
-    return m
 
 
 def glb_placements(doc):

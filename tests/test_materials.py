@@ -15,17 +15,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REPO, SAMPLES, assert_valid, read_glb
 
 from prep.materials import presets as materials
 from prep.materials import textures
 from prep.pipeline import convert_file
 from prep.cli import main
-from prep.config.settings import Settings, load_job, load_settings
+from prep.config.settings import Settings
+from prep.config.yaml_file import load_job, load_settings
 from prep.errors import ConfigError
 from prep.materials.presets import DEFAULT_RULES, PRESETS, Rule, assign, parse_color
-from tests.test_batch import assert_valid, read_glb, validator  # noqa: F401 (fixture)
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 COARSE = "0.5"
 
 
@@ -104,8 +104,8 @@ def test_materials_section(tmp_path):
     assert table["blue_paint"].model == "paint" and table["blue_paint"].specular_exponent == 90.0
     assert table["blue_paint"].color == pytest.approx(parse_color("#1030a0"))
     assert table["satin"].metallic == 1.0 and table["satin"].roughness == 0.3
-    assert [r.preset for r in s.material_rules] == ["blue_paint", "satin", "glass", "plastic"]
-    assert len(s.material_rules[1].colors) == 2
+    assert [r.preset for r in s.materials.material_rules] == ["blue_paint", "satin", "glass", "plastic"]
+    assert len(s.materials.material_rules[1].colors) == 2
     got = s.presets_of(("door_FL",), [None, (0.9, 0.9, 0.9)], [(), ()])
     assert [g.name for g in got] == ["blue_paint", "blue_paint"]
     got = s.presets_of(("hood",), [(0.9, 0.9, 0.9), None, None], [(), ("12",), ()])
@@ -149,8 +149,8 @@ def test_material_config_errors_name_the_line(tmp_path, body, line, message):
 
 
 def test_shipped_config_has_the_rules_and_a_catch_all():
-    s = load_job(Path(__file__).resolve().parent.parent / "configs" / "nightly.yaml").settings
-    assert s.material_rules[-1].catch_all and s.material_rules[-1].preset == "plain"
+    s = load_job(REPO / "configs" / "nightly.yaml").settings
+    assert s.materials.material_rules[-1].catch_all and s.materials.material_rules[-1].preset == "plain"
     assert [g.name for g in s.presets_of(("rim_FL",), [None], [()])] == ["brushed_aluminium"]
     assert [g.name for g in s.presets_of(("karosserie",), [None], [()])] == ["metallic_paint"]
     assert [g.name for g in s.presets_of(("bracket",), [None], [()])] == ["plain"]
@@ -164,7 +164,7 @@ def wheels(tmp_path_factory):
     out = tmp_path_factory.mktemp("mat_wheels")
     glb = out / "wheel_assembly.glb"
     entry = convert_file(str(SAMPLES / "wheel_assembly.step"), str(glb),
-                         Settings(chord_tolerance_mm=float(COARSE)))
+                         Settings.from_options(chord_tolerance_mm=float(COARSE)))
     assert entry["status"] == "ok", entry["error"]
     doc, binary = read_glb(glb)
     return {"glb": glb, "entry": entry, "doc": doc, "bin": binary}
@@ -316,7 +316,8 @@ def test_report_bytes_per_attribute_match_the_accessors(wheels):
 
 def test_written_twice_byte_identical(wheels, tmp_path):
     again = tmp_path / "again.glb"
-    convert_file(str(SAMPLES / "wheel_assembly.step"), str(again), Settings(chord_tolerance_mm=float(COARSE)))
+    convert_file(str(SAMPLES / "wheel_assembly.step"), str(again),
+                 Settings.from_options(chord_tolerance_mm=float(COARSE)))
     assert again.read_bytes() == wheels["glb"].read_bytes()
 
 
@@ -382,7 +383,7 @@ def test_layers_pick_materials(tmp_path, validator):
     _write_layered_step(src)
     proto = read_cad(src).prototypes[0]
     assert sorted(set(proto.face_layers)) == [("7",), ("7", "GLAS_TOP")]
-    s = Settings(chord_tolerance_mm=0.5, material_rules=(
+    s = Settings.from_options(chord_tolerance_mm=0.5, material_rules=(
         Rule("glass", layers=("glas*",)), Rule("rubber", layers=("7",)), Rule("plain")))
     out = tmp_path / "cover.glb"
     entry = convert_file(str(src), str(out), s)
@@ -412,7 +413,7 @@ def test_user_ndf_png(tmp_path, validator):
                    "material: mine\n", encoding="utf-8")
     s = load_settings(cfg)
     out = tmp_path / "rim.glb"
-    entry = convert_file(str(SAMPLES / "rim.step"), str(out), Settings(**{**s.__dict__, "chord_tolerance_mm": 1.0}))
+    entry = convert_file(str(SAMPLES / "rim.step"), str(out), s.with_options(chord_tolerance_mm=1.0))
     assert entry["status"] == "ok", entry["error"]
     assert_valid(validator, [out])
     doc, binary = read_glb(out)
@@ -428,7 +429,7 @@ def test_extension_blocks_follow_the_documented_schema(wheels):
     """The written PREP_materials_shading blocks against prep/schema's JSON schema:
     required keys present, no undocumented key, numbers inside their documented ranges
     (checked by hand: jsonschema is not a dependency)."""
-    root = Path(__file__).resolve().parent.parent / "prep" / "schema"
+    root = REPO / "prep" / "schema"
     schema = json.loads((root / "PREP_materials_shading.schema.json").read_text(encoding="utf-8"))
     seen = set()
     for m in wheels["doc"]["materials"]:
@@ -459,7 +460,7 @@ def test_open_surfaces_are_double_sided(tmp_path, validator):
     got = {}
     for name in ("body_panel.step", "rim.step"):
         out = tmp_path / (Path(name).stem + ".glb")
-        entry = convert_file(str(SAMPLES / name), str(out), Settings(chord_tolerance_mm=1.0))
+        entry = convert_file(str(SAMPLES / name), str(out), Settings.from_options(chord_tolerance_mm=1.0))
         assert entry["status"] == "ok", entry["error"]
         doc, _ = read_glb(out)
         got[name] = ({m.get("doubleSided", False) for m in doc["materials"]}, entry["open_edges"])

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import SAMPLES
 from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Curve2d, BRepAdaptor_Surface
 from OCP.BRepBndLib import BRepBndLib
@@ -47,7 +48,6 @@ from OCP.XCAFDoc import (
     XCAFDoc_ShapeTool,
 )
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 SCRIPT = SAMPLES / "make_samples.py"
 FILES = ("rim.step", "body_panel.step", "wheel_assembly.step", "patches.igs")
 

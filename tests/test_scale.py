@@ -7,7 +7,6 @@ run, files left in the output directory, exit codes and error lines.
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 import signal
@@ -18,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import SAMPLES, read_report
 
 from prep.cli import main
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 TOL = "1"
 
 
@@ -31,10 +30,6 @@ def _inputs(tmp_path: Path, names=("rim.step", "patches.igs", "body_panel.step")
     for n in names:
         shutil.copyfile(SAMPLES / n, src / n)
     return src
-
-
-def _report(out: Path) -> dict:
-    return json.loads((out / "report.json").read_text(encoding="utf-8"))
 
 
 def _outputs(out: Path) -> dict[str, bytes]:
@@ -48,14 +43,14 @@ def _temps(out: Path) -> list[str]:
 def test_rerun_skips_unchanged_and_rebuilds_what_changed(tmp_path):
     src, out = _inputs(tmp_path), tmp_path / "out"
     assert main(["batch", str(src), "-o", str(out), "--tolerance", TOL, "-q"]) == 0
-    first = _report(out)
+    first = read_report(out)
     assert first["totals"]["cached"] == 0
     before = _outputs(out)
     mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("*.glb")}
 
     # Nothing changed: every entry is the last run's, no output is touched.
     assert main(["batch", str(src), "-o", str(out), "--tolerance", TOL, "-q"]) == 0
-    second = _report(out)
+    second = read_report(out)
     assert second["totals"]["cached"] == 3 and all(p["cached"] for p in second["parts"])
     assert _outputs(out) == before
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.glb")} == mtimes
@@ -67,19 +62,19 @@ def test_rerun_skips_unchanged_and_rebuilds_what_changed(tmp_path):
     # One input changes (another part's content under the same name): only it rebuilds.
     shutil.copyfile(SAMPLES / "rim.step", src / "body_panel.step")
     assert main(["batch", str(src), "-o", str(out), "--tolerance", TOL, "-q"]) == 0
-    third = {Path(p["source"]).name: p for p in _report(out)["parts"]}
+    third = {Path(p["source"]).name: p for p in read_report(out)["parts"]}
     assert [n for n, p in third.items() if not p["cached"]] == ["body_panel.step"]
     assert third["body_panel.step"]["triangles"] == third["rim.step"]["triangles"]  # it holds the rim now
 
     # A setting that changes output bytes rebuilds everything; one that does not (jobs) doesn't.
     assert main(["batch", str(src), "-o", str(out), "--tolerance", TOL, "--jobs", "2", "-q"]) == 0
-    assert _report(out)["totals"]["cached"] == 3
+    assert read_report(out)["totals"]["cached"] == 3
     assert main(["batch", str(src), "-o", str(out), "--tolerance", "2", "-q"]) == 0
-    assert _report(out)["totals"]["cached"] == 0
+    assert read_report(out)["totals"]["cached"] == 0
     # --force rebuilds, and the rebuilt bytes equal the cached ones (deterministic output).
     after = _outputs(out)
     assert main(["batch", str(src), "-o", str(out), "--tolerance", "2", "--force", "-q"]) == 0
-    assert _report(out)["totals"]["cached"] == 0 and _outputs(out) == after
+    assert read_report(out)["totals"]["cached"] == 0 and _outputs(out) == after
 
 
 def test_edited_output_is_rebuilt(tmp_path):
@@ -88,7 +83,7 @@ def test_edited_output_is_rebuilt(tmp_path):
     good = (out / "patches.glb").read_bytes()
     (out / "patches.glb").write_bytes(good[:100])  # someone truncated it
     assert main(["batch", str(src), "-o", str(out), "--tolerance", TOL, "-q"]) == 0
-    assert _report(out)["totals"]["cached"] == 0
+    assert read_report(out)["totals"]["cached"] == 0
     assert (out / "patches.glb").read_bytes() == good
 
 
@@ -117,7 +112,7 @@ def test_kill_9_and_restart_gives_the_clean_result(tmp_path):
     assert main(["batch", str(src), "-o", str(out), "--tolerance", "0.2", "-q"]) == 0
     assert _outputs(out) == _outputs(clean)
     assert not _temps(out), _temps(out)
-    assert _report(out)["totals"]["cached"] >= 1  # what the killed run finished is kept
+    assert read_report(out)["totals"]["cached"] >= 1  # what the killed run finished is kept
 
 
 def test_stale_temp_files_are_removed(tmp_path):
@@ -142,7 +137,7 @@ def test_dask_local_cluster_matches_the_local_run(tmp_path):
     cfg.write_text("executor: dask\njobs: 2\n", encoding="utf-8")
     assert main(["batch", str(src), "-o", str(dask_out), "-c", str(cfg), "--tolerance", TOL, "-q"]) == 0
     assert _outputs(dask_out) == _outputs(local) and len(_outputs(local)) == 2
-    rep = _report(dask_out)
+    rep = read_report(dask_out)
     assert rep["settings"]["executor"] == "dask" and rep["totals"]["ok"] == 2
 
 
@@ -161,7 +156,7 @@ def test_dask_scheduler_address_and_failures(tmp_path):
             code = main(["batch", str(src), "-o", str(out), "--tolerance", TOL,
                          "--scheduler", cluster.scheduler_address, "-q"])
     assert code == 1
-    by = {Path(p["source"]).name: p for p in _report(out)["parts"]}
+    by = {Path(p["source"]).name: p for p in read_report(out)["parts"]}
     assert by["patches.igs"]["status"] == "ok"
     assert by["broken.step"]["status"] == "failed" and "broken.step" in by["broken.step"]["error"]
     assert not _temps(out)
@@ -180,7 +175,7 @@ def test_memory_limit_fails_the_file_not_the_batch(tmp_path):
     out = tmp_path / "out"
     code = main(["batch", str(src), "-o", str(out), "--tolerance", TOL, "--memory-limit", "64", "-q"])
     assert code == 1
-    (p,) = _report(out)["parts"]
+    (p,) = read_report(out)["parts"]
     assert p["status"] == "failed" and ("memory" in p["error"]), p["error"]
     assert "\n" not in p["error"] and not list(out.glob("*.glb")) and not _temps(out)
     # A generous limit changes nothing.
@@ -213,7 +208,7 @@ def test_html_report_and_prep_report(tmp_path, capsys):
     ("preview_width: 0\n", 1, "preview_width: 0 is out of range [16, inf)"),
 ])
 def test_run_settings_are_checked(tmp_path, body, line, message):
-    from prep.config.settings import load_settings
+    from prep.config.yaml_file import load_settings
     from prep.errors import ConfigError
 
     p = tmp_path / "s.yaml"
@@ -233,7 +228,7 @@ def test_previews_in_the_report(tmp_path):
     cfg.write_text("preview_images: true\npreview_width: 160\npreview_height: 120\n", encoding="utf-8")
     out = tmp_path / "out"
     assert main(["batch", str(src), "-o", str(out), "-c", str(cfg), "--tolerance", TOL, "-q"]) == 0
-    (p,) = _report(out)["parts"]
+    (p,) = read_report(out)["parts"]
     png = Path(p["preview"])
     assert png == out / "previews" / "rim.png"
     img = decode_png(png.read_bytes())
@@ -244,7 +239,7 @@ def test_previews_in_the_report(tmp_path):
     assert "data:image/png;base64," in (out / "report.html").read_text(encoding="utf-8")
     before = png.stat().st_mtime_ns
     assert main(["batch", str(src), "-o", str(out), "-c", str(cfg), "--tolerance", TOL, "-q"]) == 0
-    assert _report(out)["parts"][0]["cached"] and png.stat().st_mtime_ns == before
+    assert read_report(out)["parts"][0]["cached"] and png.stat().st_mtime_ns == before
 
 
 def test_per_part_settings_rebuild_only_the_files_they_touch(tmp_path):
@@ -259,7 +254,7 @@ def test_per_part_settings_rebuild_only_the_files_they_touch(tmp_path):
     def run(text: str, where: Path) -> dict[str, dict]:
         cfg.write_text(base + text, encoding="utf-8")
         assert main(["batch", str(src), "-o", str(where), "-c", str(cfg), "-q"]) == 0
-        return {Path(p["source"]).name: p for p in _report(where)["parts"]}
+        return {Path(p["source"]).name: p for p in read_report(where)["parts"]}
 
     run("", out)
     rim_override = "overrides:\n  - match: 'rim*'\n    chord_tolerance_mm: 0.5\n"

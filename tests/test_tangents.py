@@ -3,7 +3,7 @@ reference MikkTSpace: no mocks, every assertion on a measured quantity.
 
 Parts are built with cadquery, written to STEP in a temporary folder and read back with
 `prep.kernel.read.read_cad`, then meshed with `prep.kernel.tessellate.mesh_prototype`; the rim comes from
-sample_cad/. The reference is the npm package `mikktspace` (WebAssembly build of
+sample_cad/ (meshed once per session, conftest.sample_mesh). The reference is the npm package `mikktspace` (WebAssembly build of
 gltf-rs/mikktspace, pinned in prep/gltf/validator/package.json, installed into .tools by the
 Makefile), run through Node by tests/mikk.mjs on unindexed per-corner arrays.
 
@@ -25,30 +25,20 @@ from pathlib import Path
 import cadquery as cq
 import numpy as np
 import pytest
+from conftest import REPO, step_proto
 
-from prep.kernel.read import CadPrototype, read_cad
 from prep.mesh.part import Part
 from prep.kernel.surface import FaceSurfaces  # noqa: E402
 from prep.mesh.tangents import (TangentSplit, axis_tangents, frame_errors, surface_tangents,
                            uv_tangents, with_tangents)
 from prep.kernel.tessellate import MeshSettings, mesh_prototype
 
-REPO = Path(__file__).resolve().parent.parent
-SAMPLES = REPO / "sample_cad"
 MIKK_SCRIPT = Path(__file__).resolve().parent / "mikk.mjs"
 MIKK_PACKAGE = REPO / ".tools" / "node_modules" / "mikktspace"
 ACCEPT = 1e-3  # the issue's bound on each frame error
 
 
 # --------------------------------------------------------------------------- helpers
-
-def step_proto(shape, folder: Path, name: str) -> CadPrototype:
-    path = folder / f"{name}.step"
-    cq.exporters.export(shape, str(path))
-    model = read_cad(path)
-    assert len(model.prototypes) == 1
-    return model.prototypes[0]
-
 
 SHAPES = {
     "torus": (lambda: cq.Solid.makeTorus(20.0, 5.0), 0.02),
@@ -64,20 +54,19 @@ UV_SCALE = {"torus": (20.0, 5.0), "sphere": (10.0, 10.0), "cone": (10.0, 1.0),
 
 
 @pytest.fixture(scope="module")
-def meshed(tmp_path_factory):
-    """name -> (Part, faces); meshed once per module."""
+def meshed(tmp_path_factory, sample_mesh):
+    """name -> (Part, faces); meshed once per module, the rim (at 0.1 mm) once per session."""
     folder = tmp_path_factory.mktemp("tangents")
     cache: dict[str, tuple[Part, tuple]] = {}
 
     def get(name: str):
         if name not in cache:
             if name == "rim":
-                proto = read_cad(SAMPLES / "rim.step").prototypes[0]
-                tol = 0.1
+                proto, part, _ = sample_mesh("rim.step", 0.1)
             else:
                 make, tol = SHAPES[name]
                 proto = step_proto(make(), folder, name)
-            part, _ = mesh_prototype(proto, MeshSettings(chord_tolerance_mm=tol))
+                part, _ = mesh_prototype(proto, MeshSettings(chord_tolerance_mm=tol))
             cache[name] = (part, proto.faces)
         return cache[name]
 

@@ -3,7 +3,8 @@ measured quantity.
 
 Parts are built with cadquery, written to STEP in tmp_path and read back with
 `prep.kernel.read.read_cad`, so the whole reading path (STEP writer, XCAF reader, face order) is
-exercised; the committed samples in sample_cad/ are read the same way. The deviation that
+exercised; the committed samples in sample_cad/ are read the same way (and meshed once per
+session per tolerance: conftest.sample_mesh). The deviation that
 `mesh_prototype` reports is re-measured here independently: triangle centroids are
 projected onto the exact surfaces with OCCT's global projection (GeomAPI_ProjectPointOnSurf),
 not the Newton/analytic shortcuts prep itself uses.
@@ -16,11 +17,11 @@ from __future__ import annotations
 import math
 import re
 import time
-from pathlib import Path
 
 import cadquery as cq
 import numpy as np
 import pytest
+from conftest import SAMPLES, proto_from_file, signed_volume, step_proto
 from OCP.BRep import BRep_Tool
 from OCP.BRepGProp import BRepGProp
 from OCP.BRepTools import BRepTools
@@ -29,32 +30,17 @@ from OCP.GProp import GProp_GProps
 from OCP.gp import gp_Pnt
 from scipy.spatial import cKDTree
 
-from prep.kernel.read import CadPrototype, read_cad
+from prep.kernel.read import CadPrototype
 from prep.errors import TessellationError
 from prep.mesh.part import Part
 from prep.kernel.tessellate import MeshReport, MeshSettings, mesh_prototype
 from prep.mesh.edges import edge_stats
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 N_CHECK = 300          # centroids re-measured independently per part
 COS_1DEG = math.cos(math.radians(1.0))
 
 
 # --------------------------------------------------------------------------- helpers
-
-def proto_from_file(path) -> CadPrototype:
-    """The single prototype of a CAD file, through prep's own reader."""
-    model = read_cad(path)
-    assert len(model.prototypes) == 1, f"{path}: {len(model.prototypes)} prototypes"
-    return model.prototypes[0]
-
-
-def step_proto(shape, tmp_path: Path, name: str) -> CadPrototype:
-    """Write a cadquery shape/workplane to STEP and read it back as a prototype."""
-    path = tmp_path / f"{name}.step"
-    cq.exporters.export(shape, str(path))
-    return proto_from_file(path)
-
 
 def mesh(proto: CadPrototype, tol: float, **kw) -> tuple[Part, MeshReport]:
     return mesh_prototype(proto, MeshSettings(chord_tolerance_mm=tol, **kw))
@@ -148,11 +134,6 @@ def assert_unit_normals(part: Part) -> None:
     assert np.all(np.abs(length - 1.0) < 1e-6), f"worst | |n| - 1 | = {np.abs(length - 1).max():.3g}"
 
 
-def signed_volume(part: Part) -> float:
-    p, t = part.positions, part.triangles
-    return float(np.einsum("ij,ij->i", p[t[:, 0]], np.cross(p[t[:, 1]], p[t[:, 2]])).sum() / 6.0)
-
-
 def brep_volume_area(proto: CadPrototype) -> tuple[float, float]:
     g = GProp_GProps()
     BRepGProp.VolumeProperties_s(proto.shape, g)
@@ -165,11 +146,10 @@ def brep_volume_area(proto: CadPrototype) -> tuple[float, float]:
 
 @pytest.mark.parametrize("tol", [0.5, 0.1, 0.02])
 @pytest.mark.parametrize("name", ["rim.step", "body_panel.step", "patches.igs"])
-def test_sample_deviation_within_tolerance(name, tol):
+def test_sample_deviation_within_tolerance(sample_mesh, name, tol):
     # The core promise: on real parts (solid, open B-spline shell, inch IGES quilt) the
     # reported deviation holds the request, and an independent measurement agrees.
-    proto = proto_from_file(SAMPLES / name)
-    part, report = mesh(proto, tol)
+    proto, part, report = sample_mesh(name, tol)
     bound = allowed(report, tol)
     assert report.triangles == part.n_triangles > 0
     assert report.max_deviation_mm <= bound

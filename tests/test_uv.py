@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import multiprocessing
 import sys
-from pathlib import Path
 
 import cadquery as cq
 import numpy as np
@@ -18,7 +17,7 @@ import pytest
 from OCP.BRepAdaptor import BRepAdaptor_Surface
 from quilts import prototype
 
-from prep.kernel.read import CadPrototype, read_cad
+from prep.kernel.read import CadPrototype
 from prep.mesh.part import Part
 from prep.kernel.tessellate import MeshSettings, mesh_prototype
 from prep.kernel.surface import FaceSurfaces  # noqa: E402
@@ -26,7 +25,6 @@ from prep.mesh.uv import (UVSettings, _run_xatlas, _xatlas_options, atlas_texcoo
                      texcoord_areas, texcoords)
 from prep.mesh.heal import heal_mesh
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 MM = 10.0  # mm per repeat in most tests: several repeats across each test part
 
 
@@ -142,9 +140,8 @@ def filleted():
 
 
 @pytest.fixture(scope="module")
-def rim():
-    proto = read_cad(SAMPLES / "rim.step").prototypes[0]
-    proto, part = meshed(proto, chord=0.5)
+def rim(sample_mesh):
+    proto, part, _ = sample_mesh("rim.step", 0.5)
     return proto, healed(part)
 
 

@@ -4,7 +4,7 @@ In:  (1) a tiny hand-made GLB written here (a box with a KHR_materials_clearcoat
      KHR_materials_ior material, and one box mesh with KHR_materials_anisotropy and
      TANGENT placed by four nodes), which checks the harness itself;
      (2) sample_cad/wheel_assembly.step converted by prep's real CLI
-     (`python -m prep.cli batch ... --tolerance 0.5`).
+     (`prep batch ... --tolerance 0.5`: conftest.batch_wheels, shared with test_batch).
      Each GLB is rendered once by tests/viewer/three_render.mjs (Node + playwright-core +
      Debian's /usr/bin/chromium, three.js from .tools/node_modules).
 Out: assertions on the viewer's JSON report: the 256x256 frame is not blank (share of
@@ -24,18 +24,14 @@ import os
 import shutil
 import struct
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import REPO
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:  # lets `pytest tests/test_viewer.py` run from anywhere
-    sys.path.insert(0, str(REPO))
-
-from prep.gltf import validate  # noqa: E402
-from prep.errors import PrepError  # noqa: E402
+from prep.gltf import validate
+from prep.errors import PrepError
 
 SCRIPT = REPO / "tests" / "viewer" / "three_render.mjs"
 # Debian's package by default (what `make test` installs); $PREP_CHROMIUM points elsewhere.
@@ -238,11 +234,9 @@ def tiny(tiny_glb, viewer):
     return {"glb": tiny_glb, "report": viewer(tiny_glb, tiny_glb.with_suffix(".png"))}
 
 
-def test_tiny_glb_is_valid(tiny_glb):
+def test_tiny_glb_is_valid(tiny_glb, validator):
     """The harness's own input is clean glTF, so its failures are the viewer's."""
-    if not validate.validator_available():
-        pytest.skip(validate.validator_problem())
-    r = validate.validate_gltf([tiny_glb])[str(tiny_glb)]
+    r = validator([tiny_glb])[str(tiny_glb)]
     assert r["numErrors"] == 0 and r["numWarnings"] == 0, r["messages"][:5]
 
 
@@ -277,15 +271,12 @@ def test_tiny_renders_and_reads_extensions(tiny):
 
 
 @pytest.fixture(scope="module")
-def wheels(tmp_path_factory, viewer):
-    out = tmp_path_factory.mktemp("viewer_wheels")
-    proc = subprocess.run(
-        [sys.executable, "-m", "prep.cli", "batch", str(REPO / "sample_cad" / "wheel_assembly.step"),
-         "-o", str(out), "--tolerance", "0.5", "-q"],
-        cwd=REPO, capture_output=True, text=True, timeout=300)
-    glb = out / "wheel_assembly.glb"
-    assert proc.returncode == 0 and glb.is_file(), (proc.returncode, proc.stderr[-2000:])
-    return {"glb": glb, "report": viewer(glb, out / "wheel_assembly.png")}
+def wheels(tmp_path_factory, viewer, batch_wheels):
+    glb = batch_wheels["glb"]
+    assert batch_wheels["code"] == 0 and glb.is_file(), (batch_wheels["code"], batch_wheels["report"])
+    # The picture goes beside, not into, the shared output folder (test_batch lists it).
+    png = tmp_path_factory.mktemp("viewer_wheels") / "wheel_assembly.png"
+    return {"glb": glb, "report": viewer(glb, png)}
 
 
 def test_wheels_picture_not_blank(wheels):

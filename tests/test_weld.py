@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import math
 import time
-from pathlib import Path
 
 import cadquery as cq
 import numpy as np
 import pytest
+from conftest import signed_volume
 from OCP.BRep import BRep_Tool
 from OCP.BRepGProp import BRepGProp, BRepGProp_Face
 from OCP.BRepTools import BRepTools
@@ -25,14 +25,13 @@ from OCP.GProp import GProp_GProps
 from quilts import SIZE, compound, patch, prototype, quilt
 from scipy.spatial import cKDTree
 
-from prep.kernel.read import CadPrototype, read_cad
+from prep.kernel.read import CadPrototype
 from prep.kernel.sew import default_sewing_tolerance, free_edge_points, prototype_with_shape, sew
 from prep.mesh.part import Part
 from prep.kernel.tessellate import MeshSettings, mesh_prototype, shape_diagonal
 from prep.mesh.edges import edge_stats, merge_coincident
 from prep.mesh.heal import heal_mesh, remove_degenerate, weld, zip_cracks
 
-SAMPLES = Path(__file__).resolve().parent.parent / "sample_cad"
 CHORD = 0.05         # mm, chord tolerance of the meshes
 
 
@@ -98,11 +97,6 @@ def symmetric_displacement(a: np.ndarray, b: np.ndarray) -> float:
     return max(float(cKDTree(b).query(a)[0].max()), float(cKDTree(a).query(b)[0].max()))
 
 
-def signed_volume(part: Part) -> float:
-    p, t = part.positions, part.triangles
-    return float(np.einsum("ij,ij->i", p[t[:, 0]], np.cross(p[t[:, 1]], p[t[:, 2]])).sum() / 6.0)
-
-
 # --------------------------------------------------------------------------- closed solids
 
 SOLIDS = {
@@ -135,12 +129,11 @@ def test_closed_solid_heals_to_zero_open_and_non_manifold(kind):
     assert signed_volume(healed) == pytest.approx(g.Mass(), rel=0.01)
 
 
-def test_rim_heals_fast():
+def test_rim_heals_fast(sample_mesh):
     """The sample rim meshed at 0.01 mm: 222k triangles, 137k vertices, closed. Measured
     heal_mesh time on the 2-core development machine (shared with other work): 0.5 s
     (0.9 s before labels were computed once and shared by the stages)."""
-    proto = read_cad(SAMPLES / "rim.step").prototypes[0]
-    part = mesh(proto, chord=0.01, guarantee=False)
+    _, part, _ = sample_mesh("rim.step", 0.01, guarantee=False)
     assert part.n_triangles > 200_000
     t0 = time.perf_counter()
     _, rep = heal_mesh(part, tolerance_mm=0.05, boundary_points=np.zeros((0, 3)))
