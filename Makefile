@@ -24,6 +24,12 @@ $(STAMP): $(BIN)/python pyproject.toml
 	mkdir -p .tools && cp prep/gltf/validator/package.json prep/gltf/validator/package-lock.json .tools/ && npm ci --prefix .tools --no-audit --no-fund
 	touch $@
 
+# report.html's 3D view: three.js and its addons bundled by esbuild (both pinned in
+# prep/gltf/validator/package.json) into one classic script, since a page opened from
+# file:// may not import ES modules; prep copies it into OUT/report-assets/.
+.tools/report-three.js: .tools/.installed prep/report/three_entry.js prep/report/bundle.py | $(STAMP)
+	$(BIN)/python -m prep.report.bundle
+
 # Debian's Chromium, the browser tests/test_viewer.py drives through playwright-core
 # (Playwright's own browser download is not used).
 /usr/bin/chromium:
@@ -37,12 +43,12 @@ egl:
 
 # The nightly job validates every file it writes (the npm validator) and draws a preview
 # of each (EGL).
-run: $(STAMP) .tools/.installed | egl
+run: $(STAMP) .tools/.installed .tools/report-three.js | egl
 	$(BIN)/prep nightly configs/nightly.yaml
 
 # Chromium is order-only (after the |): a missing binary is still installed, but its mtime
 # never makes anything rebuild.
-test: $(STAMP) .tools/.installed | /usr/bin/chromium egl
+test: $(STAMP) .tools/.installed .tools/report-three.js | /usr/bin/chromium egl
 	$(BIN)/python -m pytest -q
 
 samples: $(STAMP)
