@@ -3,10 +3,11 @@
 
 In:  argv.
 Out: files under the output directory (see `prep.jobs.batch`), a summary table on stdout,
-     progress and errors on stderr, and an exit code:
+     progress and errors on stderr, and an exit code (documented in `prep.errors`):
          0  every file converted
-         1  some files failed (the others are written)
+         1  some files failed or were skipped (the others are written)
          2  usage or configuration error (nothing converted)
+         3  every file converted, but a cache record or report.html was not written
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 from prep import __version__
 from prep.cli_parser import Parser as _Parser
-from prep.errors import EXIT_OK, EXIT_PART_FAILED, EXIT_USAGE, ConfigError, PrepError
+from prep.errors import EXIT_INTERRUPTED, EXIT_USAGE, ConfigError, PrepError, batch_exit_code
 
 
 def _tessellation_flags(p: argparse.ArgumentParser) -> None:
@@ -48,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     r = sub.add_parser("report", help="print the summary of a finished run and rewrite its report.html")
     r.add_argument("report", metavar="OUT", help="the run's output directory, or its report.json")
+    r.add_argument("--open", action="store_true", help="then open report.html in the web browser")
 
     for p in (b, n, r):
         p.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
@@ -82,7 +84,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("prep: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
 
 
 def _run(args) -> int:
@@ -92,7 +94,7 @@ def _run(args) -> int:
     from prep.config.yaml_file import expand_inputs, load_job, load_settings
 
     if args.command == "report":
-        return _report(Path(args.report), quiet=args.quiet)
+        return _report(Path(args.report), quiet=args.quiet, open_page=args.open)
     if args.command not in ("batch", "nightly"):
         return args.func(args)  # a renderer subcommand (prep/render/cli.py)
     if args.command == "batch":
@@ -106,13 +108,15 @@ def _run(args) -> int:
     missing = [i for i in inputs if not Path(i).exists()]
     if missing:
         raise ConfigError(f"input not found: {missing[0]}")
-    files = find_cad_files(expand_inputs(inputs))
+    skipped: list[tuple[str, str]] = []  # what the search met and could not take, and why
+    files = find_cad_files(expand_inputs(inputs), skipped=skipped)
     if not files:
-        raise ConfigError(f"no .stp/.step/.igs/.iges files found in {', '.join(map(str, inputs))}")
-    return _convert(files, out_dir, settings, quiet=args.quiet, force=args.force)
+        why = f" ({len(skipped)} skipped; first: {skipped[0][0]}: {skipped[0][1]})" if skipped else ""
+        raise ConfigError(f"no .stp/.step/.igs/.iges files found in {', '.join(map(str, inputs))}{why}")
+    return _convert(files, out_dir, settings, quiet=args.quiet, force=args.force, skipped=skipped)
 
 
-def _report(path: Path, *, quiet: bool) -> int:
+def _report(path: Path, *, quiet: bool, open_page: bool = False) -> int:
     """`prep report OUT`: the summary table of a finished run, and its report.html again."""
     import json
 
@@ -128,15 +132,26 @@ def _report(path: Path, *, quiet: bool) -> int:
         raise ConfigError(f"{report_path}: no such report (run prep batch or prep nightly first)") from None
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ConfigError(f"{report_path}: not a prep report.json ({type(err).__name__}: {err})") from None
-    write_html(report, report_path.parent / "report.html")
+    # Entries lacking other keys are shown with "-" there; these two say what an entry is.
+    for i, p in enumerate(report["parts"]):
+        if not (isinstance(p, dict) and isinstance(p.get("source"), str) and isinstance(p.get("status"), str)):
+            raise ConfigError(f"{report_path}: not a prep report.json (parts[{i}] has no source and status)")
+    page = report_path.parent / "report.html"
+    write_html(report, page)
     if not quiet:
         from prep.report.summary import summary_table
 
         print(summary_table(report))
-    return EXIT_OK if report["totals"]["failed"] == 0 else EXIT_PART_FAILED
+    if open_page:
+        import webbrowser
+
+        # The page works from file:// (prep.report.html); False: no browser to hand it to.
+        if not webbrowser.open(page.resolve().as_uri()):
+            print(f"prep: no web browser found; open {page} by hand", file=sys.stderr)
+    return batch_exit_code(report)
 
 
-def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False) -> int:
+def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False, skipped=()) -> int:
     from prep.jobs.batch import run_batch
 
     bar = None
@@ -166,14 +181,14 @@ def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False
                 print(msg, file=sys.stderr)
 
     report = run_batch(files, out_dir, settings, jobs=settings.jobs.jobs, progress=progress,
-                       started=started, force=force)
+                       started=started, force=force, skipped=skipped)
     if bar is not None:
         bar.close()
     if not quiet:
         from prep.report.summary import summary_table
 
         print(summary_table(report))
-    return EXIT_OK if report["totals"]["failed"] == 0 else EXIT_PART_FAILED
+    return batch_exit_code(report)
 
 
 if __name__ == "__main__":

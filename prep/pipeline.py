@@ -6,7 +6,8 @@ In:  a CAD file path and a `prep.config.settings.Settings`; for `convert_file` a
 Out: `convert_scene`: the `prep.mesh.part.Scene` and the file's typed report
      (`prep.report.records.FileReport`, its output still None), nothing written; it raises
      `PrepError` for bad data. `convert_file`, what a batch worker runs: that written
-     atomically as glTF, and the file's report.json entry as a dict; it never raises for
+     atomically as glTF (with report_3d, and its inspection sidecar OUT/<stem>.inspect.json,
+     `prep.report.inspect`), and the file's report.json entry as a dict; it never raises for
      bad data: a failed file's entry says why.
 Units: mm, seconds.
 
@@ -111,9 +112,10 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
     result for the same input under other settings: when the settings in effect for each
     of this file's parts (`resolved_key`) are still the same, that entry is returned, marked
     cached, without meshing anything."""
-    from prep.report.records import FailedFile, entry_from_dict
+    from prep.report.records import FailedFile, PartialRecord, entry_from_dict
 
     t0 = time.perf_counter()
+    partial = None
     try:
         read = read_model(source, settings)
         resolved = resolved_key(read.model, read.names, read.part_settings)
@@ -123,11 +125,13 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
                                        seconds=time.perf_counter() - t0)
             return dict(last.to_dict(), resolved_key=resolved)
         scene, report = convert_scene(source, settings, read=read)
-        report = write_output(scene, report, output, settings.output.gltf_format)
+        report = write_output(scene, report, output, settings.output.gltf_format,
+                              report_3d=settings.output.report_3d)
         report = dataclasses.replace(report, seconds=time.perf_counter() - t0)
         return dict(report.to_dict(), resolved_key=resolved)
     except PrepError as err:
         error = str(err) if err.path else f"{source}: {err}"
+        partial = getattr(err, "partial", None)  # PartialFileError: what the file lost
     except MemoryError:
         error = f"{source}: out of memory" + limit_note(settings)
     except Exception as err:  # a bug or an unexpected kernel failure: report it, go on
@@ -138,7 +142,7 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
             error = (f"{source}: internal error {type(err).__name__}: {err} "
                      f"(at {os.path.basename(last_frame.filename)}:{last_frame.lineno})").replace("\n", " ")
     return FailedFile(source=source, error=error, material=settings.materials.material,
-                      seconds=time.perf_counter() - t0).to_dict()
+                      seconds=time.perf_counter() - t0, partial=PartialRecord.of(partial)).to_dict()
 
 
 def convert_scene(source, settings, *, read: ReadModel | None = None):
@@ -158,8 +162,23 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
     sewn = [sew_prototype(proto, ps, read.model.max_edge_tolerance_mm)
             for proto, ps in zip(read.model.prototypes, read.part_settings)]
     t_sew = time.perf_counter() - t_s
+    # Every part's triangle budget before meshing any: a file whose last part is over its
+    # budget fails at once, not after the others are meshed (seen: 235 s at 1e-4 mm).
+    from prep.kernel.tessellate import _check_budget, _growth
+
+    for s, ps in zip(sewn, read.part_settings):
+        ms = ps.mesh_settings(s.diagonal_mm)
+        _check_budget(s.proto, float(ms.chord_tolerance_mm), s.diagonal_mm,
+                      np.array([_growth(f) for f in s.proto.faces]), ms)
     meshed = [mesh_and_heal(s, ps, face_presets(s.proto, read.names[k], ps))
               for k, (s, ps) in enumerate(zip(sewn, read.part_settings))]
+    # A part with no triangles is never a conversion (seen: a vertex at 1e30 left one so).
+    empty = [m.name for m in meshed if not m.part.n_triangles]
+    if empty:
+        from prep.errors import TessellationError
+
+        more = f"; {len(empty) - 1} more parts likewise" if len(empty) > 1 else ""
+        raise TessellationError(f"part '{empty[0]}': meshing gave no triangles (no usable geometry){more}")
     scene, report = assemble_scene(read, settings, meshed, sew_seconds=t_sew)
     return scene, dataclasses.replace(report, seconds=before + time.perf_counter() - t0)
 
@@ -167,10 +186,10 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
 def read_model(source, settings) -> ReadModel:
     """Read the CAD file (`prep.kernel.read.read_cad`) and resolve each prototype's names,
     settings and instance count. Raises `CadReadError` for a file that is not usable CAD."""
-    from prep.kernel.read import read_cad
+    from prep.kernel.read import partial_allowed, read_cad
 
     t0 = time.perf_counter()
-    model = read_cad(source, codepage=settings.output.name_codepage)
+    model = read_cad(source, codepage=settings.output.name_codepage, allow_partial=partial_allowed(settings))
     seconds = time.perf_counter() - t0
     instances = np.bincount([n.part for n in model.nodes if n.part is not None],
                             minlength=len(model.prototypes))
@@ -189,6 +208,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
     together: (the `Scene`, its `FileReport`, not written; its seconds the sum of the stage
     times, which `convert_scene` replaces by the wall time)."""
     from prep.mesh.part import Scene
+    from prep.report.inspect import worst_centroid_mm
     from prep.report.records import FileReport, MeshRecord, StageSeconds
 
     model, source = read.model, read.source
@@ -204,7 +224,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
         lods.append(tuple((level, r.screen_coverage) for level, r in zip(levels, level_records)))
         rec = MeshRecord.of(name=m.name, triangles=part.n_triangles, mesh=m.mesh, healing=m.healing, uv=m.uv,
                             materials=tuple(sorted({p.name for p in m.presets})), lods=level_records,
-                            instances=read.instances[k])
+                            instances=read.instances[k], worst_deviation_at_mm=worst_centroid_mm(part))
         extras.append({"prep": {"part": k, "source": os.path.basename(source),
                                 "tolerance_mm": rec.tolerance_mm,
                                 "max_deviation_mm": rec.max_deviation_mm,
@@ -235,24 +255,34 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
                   mm_per_repeat=settings.uv.mm_per_repeat, up_axis=settings.output.up_axis,
                   part_lods=tuple(lods) if any(lods) else (),
                   # Open surfaces show their back; closed solids never do (culling).
-                  double_sided=tuple(r.open_edges > 0 for r in records))
+                  double_sided=tuple(r.open_edges > 0 for r in records),
+                  deviation_attribute=settings.delivery.deviation_attribute)
     stages = StageSeconds(read=read.seconds, sew=sew_seconds, mesh=t_mesh, measure=t_measure, weld=t_weld,
                           uv=t_uv, lod=t_lod)
     report = FileReport.of(source=source, material=settings.materials.material, format=model.format,
                            unit=model.unit, meshes=tuple(records),
                            file_edge_tolerance_mm=model.max_edge_tolerance_mm, materials=names,
-                           seconds_by_stage=stages,
+                           seconds_by_stage=stages, partial=model.partial,
                            seconds=read.seconds + sew_seconds + t_mesh + t_measure + t_weld + t_uv + t_lod)
     return scene, report
 
 
-def write_output(scene, report, output: str, fmt: str):
+def write_output(scene, report, output: str, fmt: str, *, report_3d: bool = False):
     """Write `scene` to `output` atomically as "glb" or "gltf" (JSON + .bin); returns
-    `report` with the output, its byte counts and the write time."""
+    `report` with the output, its byte counts and the write time. With `report_3d`, the
+    inspection sidecar (`prep.report.inspect`) is written after it, atomically too.
+
+    The last run's sidecar goes first, so that whatever stops the write half-way never
+    leaves a sidecar beside a glTF it does not describe."""
     from prep.gltf.write import write_scene
+    from prep.report.inspect import remove_sidecar, write_sidecar
 
     t_w = time.perf_counter()
-    sizes = write_scene(scene, output, fmt=fmt)
+    remove_sidecar(output)
+    layout: list = []
+    sizes = write_scene(scene, output, fmt=fmt, layout=layout)
+    if report_3d:
+        write_sidecar(scene, layout, report, output)
     return report.written(output, sizes, time.perf_counter() - t_w)
 
 
@@ -376,7 +406,8 @@ def heal_part(part, sewn: SewnPrototype, part_settings, mesh):
     part, w = heal_mesh(part, tolerance_mm=tol, crease_deg=part_settings.healing.crease_deg,
                         boundary_points=points, fill_width_mm=mesh.tolerance_mm)
     t_m = time.perf_counter()
-    healed_dev, changed = remeasure_changed(proto.faces, unhealed, part)
+    healed_dev, changed, triangle_deviation = remeasure_changed(proto.faces, unhealed, part)
+    part = dataclasses.replace(part, triangle_deviation=triangle_deviation)
     return part, HealingRecord.of(sewing_tolerance_mm=tol, sew=sr, weld=w, welded=True, triangles_changed=changed,
                                   changed_max_deviation_mm=healed_dev,
                                   remeasure_seconds=time.perf_counter() - t_m)

@@ -142,7 +142,8 @@ def test_wheels_exit_and_files(batch_wheels):
     assert batch_wheels["code"] == EXIT_OK, batch_wheels["report"]
     assert batch_wheels["glb"].is_file()
     assert sorted(p.name for p in batch_wheels["out"].iterdir()) == \
-        [".prep-cache", "report.html", "report.json", "wheel_assembly.glb"]
+        [".prep-cache", "report-assets", "report.html", "report.json", "wheel_assembly.glb",
+         "wheel_assembly.inspect.json"]
 
 
 def test_wheels_validate_clean(batch_wheels, validator):
@@ -308,7 +309,8 @@ def test_mixed_batch(mixed, validator, capsys):
 
     assert not leftovers(out), leftovers(out)
     assert sorted(p.name for p in out.iterdir()) == \
-        sorted([g.name for g in glbs] + [".prep-cache", "report.html", "report.json"])
+        sorted([g.name for g in glbs] + [g.stem + ".inspect.json" for g in glbs]
+               + [".prep-cache", "report-assets", "report.html", "report.json"])
     # Only the converted files have cache records: a broken file is tried again next time.
     assert sorted(p.name for p in (out / ".prep-cache").iterdir()) == sorted(g.name + ".json" for g in glbs)
     assert_valid(validator, glbs)

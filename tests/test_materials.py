@@ -325,7 +325,8 @@ def test_gltf_and_bin_on_request(tmp_path, validator, capsys):
     code = main(["batch", str(SAMPLES / "rim.step"), "-o", str(tmp_path), "--tolerance", "1",
                  "--format", "gltf", "-q"])
     assert code == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == [".prep-cache", "report.html", "report.json", "rim.bin", "rim.gltf"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".prep-cache", "report-assets", "report.html",
+                                                          "report.json", "rim.bin", "rim.gltf", "rim.inspect.json"]
     doc = json.loads((tmp_path / "rim.gltf").read_text(encoding="utf-8"))
     assert doc["buffers"][0]["uri"] == "rim.bin"
     assert doc["buffers"][0]["byteLength"] == (tmp_path / "rim.bin").stat().st_size

@@ -27,7 +27,7 @@ from typing import Callable
 from prep.config import checks
 from prep.materials.presets import DEFAULT_RULES, PRESETS, TANGENT_SOURCES, Preset, Rule
 
-SECTIONS = ("tessellation", "healing", "uv", "materials", "output", "jobs")
+SECTIONS = ("tessellation", "healing", "uv", "materials", "output", "delivery", "jobs")
 MESH_ALGOS = ("delabella", "watson")  # the keys of prep.kernel.tessellate._ALGOS (a test checks)
 UV_MODES = ("atlas", "surface")
 GLTF_FORMATS = ("glb", "gltf")
@@ -188,6 +188,16 @@ TABLE: tuple[Setting, ...] = (
             help="preview height, pixels"),
     Setting("report_html", "output", "bool", True, run_only=True,
             help="write OUT/report.html beside report.json"),
+    Setting("report_3d", "output", "bool", True,
+            help="write OUT/<name>.inspect.json beside each glTF: per-triangle deviation (mm) "
+                 "and open edges, for report.html's 3D view (prep.report.inspect)",
+            flags=("--no-report-3d",)),
+    # --------------------------------------------------------------- delivery
+    Setting("deviation_attribute", "delivery", "bool", False,
+            help="give the glTF's full-resolution primitives a _DEVIATION vertex attribute: "
+                 "per vertex the largest measured deviation of its triangles, mm (-1: not "
+                 "measured)",
+            flags=("--deviation-attribute",)),
     # --------------------------------------------------------------- jobs
     Setting("jobs", "jobs", "int", 1, range="[1, inf)", run_only=True,
             help="input files converted at once (worker processes, or Dask workers of a local "

@@ -24,6 +24,7 @@ Layout (every key optional unless marked; unknown keys are errors at every level
     tessellation: {chord_tolerance_mm: 0.1, angle_deg: 20}    # the tessellation keys
     healing: {sew: true, crease_deg: 30}                      # the healing keys
     uv: {uv_mode: null, mm_per_repeat: 100}                   # the uv keys
+    delivery: {deviation_attribute: false}                     # the delivery keys
     jobs: 2                      # the worker count; or a mapping, the jobs section:
     # jobs: {jobs: 2, part_timeout_s: 900, executor: local, allow_partial: false}
     materials:                   # top level only (not in profiles)
@@ -79,7 +80,7 @@ from prep.materials.presets import DEFAULT_PRESET, MODELS, PRESET_FIELDS, PRESET
 # The sections a file writes as mappings (materials: is read by _materials). There is no
 # `output:` section: in a job file `output:` is the output directory, so the output keys,
 # like the jobs keys and `material` before their sections existed, sit at the top level.
-_MAPPED = ("tessellation", "healing", "uv", "jobs")
+_MAPPED = ("tessellation", "healing", "uv", "delivery", "jobs")
 _TOP_SECTIONS = ("materials", "output", "jobs")
 _SECTION_NAMES = ("materials",) + _MAPPED  # the order of the "known keys" tip
 TOP_KEYS = ("overrides",) + tuple(s.key for s in table.TABLE if s.yaml and s.section in _TOP_SECTIONS)

@@ -5,7 +5,8 @@ In:  a `prep.mesh.part.Scene`: millimetres, 4x4 column-vector node matrices, lin
 Out: the file(s), written atomically and byte-for-byte reproducibly, and a dict of byte
      counts {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "images", "json",
      "total"} (accessor and image data without alignment padding; the padded JSON chunk;
-     the file size, both files for .gltf).
+     the file size, both files for .gltf), plus "_DEVIATION" where that is written; on
+     request, each full-resolution mesh's `MeshLayout` (for files written beside it).
 Units: metres in the file, as glTF requires. Vertex positions are float32 relative to each
 part's own origin (its bounding-box centre rounded to whole millimetres), and that offset is
 folded into the translation of every node that places the part.
@@ -30,7 +31,9 @@ Layout of the file:
   * per primitive: POSITION and NORMAL (float32) of just the vertices it uses, TEXCOORD_0
     and TANGENT only where the part carries them and the primitive's material uses them
     (`Preset.needs`), indices uint16 when they fit, else uint32; each in its own 4-byte
-    aligned buffer view of the one buffer.
+    aligned buffer view of the one buffer. With `scene.deviation_attribute`, also
+    _DEVIATION (float32 SCALAR, mm: per vertex the largest `Part.triangle_deviation` of the
+    primitive's triangles there, -1 where none was measured); the levels leave it out.
   * materials: the core pbrMetallicRoughness fallback always; KHR_materials_clearcoat,
     _anisotropy, _ior, _transmission and KHR_texture_transform where a preset uses them;
     PREP_materials_shading (prep/schema/) for prep's renderer. All in extensionsUsed, none
@@ -51,50 +54,48 @@ import json
 import math
 import os
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from prep import __version__
-from prep.atomic import write_atomically
+from prep.atomic import write_atomically, write_set_atomically
 from prep.errors import PrepError
+from prep.gltf import codes
+from prep.gltf.codes import MM_TO_M
 from prep.mesh.part import Part, Scene
 
-MM_TO_M = 1e-3
 NEUTRAL_GREY = (0.8, 0.8, 0.8, 1.0)
 UINT16_MAX_VERTICES = 65535  # index 65535 itself is the primitive-restart value, forbidden
-
-_FLOAT, _UNSIGNED_SHORT, _UNSIGNED_INT = 5126, 5123, 5125
-_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
-_GLB_MAGIC, _GLB_VERSION = 0x46546C67, 2  # b"glTF"
-_CHUNK_JSON, _CHUNK_BIN = 0x4E4F534A, 0x004E4942
-_GLB_MAX_BYTES = 2**32 - 1  # the header stores the length as uint32
 
 # CAD files often carry direction cosines with 6-15 digits; such rotations are snapped to
 # the nearest exact one. Anything further from orthonormal is a genuine shear.
 _ORTHONORMAL_TOL = 1e-5
 
 
-def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = None) -> dict:
+def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = None,
+              layout: list | None = None) -> dict:
     """Write `scene` to `path` as GLB; return byte counts (see the module docstring).
 
     `extras` (JSON-serialisable) is merged over `scene.extras` into `asset.extras`.
+    `layout`, where given, gets one `MeshLayout` per full-resolution mesh written.
     Raises `PrepError` for output that can't be written and transforms glTF can't hold.
     The file either appears complete or not at all; an existing file is replaced only on
     success.
     """
-    doc, chunks, counts = _build(scene, extras)
+    doc, chunks, counts = _build(scene, extras, layout)
     json_bytes = _json_bytes(doc)
     json_bytes += b" " * (-len(json_bytes) % 4)  # the spec pads the JSON chunk with spaces
     bin_length = sum(len(c) for c in chunks)
     total = 12 + 8 + len(json_bytes) + (8 + bin_length if bin_length else 0)
-    if total > _GLB_MAX_BYTES:
+    if total > codes.GLB_MAX_BYTES:
         raise PrepError(f"the GLB would be {total / 2**30:.1f} GiB, over the 4 GiB GLB limit; "
                         "coarsen the tessellation or split the assembly", path=os.fspath(path))
-    parts = [struct.pack("<III", _GLB_MAGIC, _GLB_VERSION, total),
-             struct.pack("<II", len(json_bytes), _CHUNK_JSON), json_bytes]
+    parts = [struct.pack("<III", codes.GLB_MAGIC, codes.GLB_VERSION, total),
+             struct.pack("<II", len(json_bytes), codes.CHUNK_JSON), json_bytes]
     if bin_length:
-        parts.append(struct.pack("<II", bin_length, _CHUNK_BIN))
+        parts.append(struct.pack("<II", bin_length, codes.CHUNK_BIN))
         parts.extend(chunks)
     write_atomically(Path(path), parts, what="glTF")
     return dict(counts, json=len(json_bytes), total=total)
@@ -104,6 +105,30 @@ def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = No
 
 
 _TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4"}
+DEVIATION = "_DEVIATION"  # application-specific attributes start with "_" (glTF 2.0, 3.7.2.1)
+DEVIATION_UNMEASURED = -1.0  # _DEVIATION of a vertex none of whose triangles was measured
+
+
+@dataclass(frozen=True, eq=False)
+class MeshLayout:
+    """Where one part's triangles went in the file: what a file beside the glTF (the
+    inspection sidecar, `prep.report.inspect`) needs to address them.
+
+    Attributes:
+        mesh: the glTF mesh index of the part's full-resolution mesh.
+        part: the part's index in `Scene.parts`.
+        name: the mesh's name as written ("" where it has none).
+        origin_mm: (3,) float64, mm, part frame: the offset subtracted from the positions
+            before they are written in metres (POSITION = (p - origin_mm) * 0.001).
+        triangles: (T,) int64 indices into `Part.triangles` in the written order: primitive
+            0's triangles first, each primitive's in its index order, degenerate ones left out.
+    """
+
+    mesh: int
+    part: int
+    name: str
+    origin_mm: np.ndarray
+    triangles: np.ndarray
 
 
 class _Builder:
@@ -119,6 +144,8 @@ class _Builder:
         self.length = 0
         self.counts = {"POSITION": 0, "NORMAL": 0, "TEXCOORD_0": 0, "TANGENT": 0, "indices": 0,
                        "images": 0}
+        self.layout: list[MeshLayout] = []
+        self.deviation = False  # write _DEVIATION (Scene.deviation_attribute)
         self.images: list[dict] = []
         self.textures: list[dict] = []
         self.samplers: list[dict] = []
@@ -146,12 +173,13 @@ class _Builder:
         if pad:
             self.chunks.append(bytes(pad))
         self.length += len(raw) + pad
-        self.counts[kind] += len(raw)
+        # _DEVIATION's count appears only where it is written: default outputs report as before.
+        self.counts[kind] = self.counts.get(kind, 0) + len(raw)
         return len(self.buffer_views) - 1
 
     def add_accessor(self, data: np.ndarray, target: int, kind: str, **fields) -> int:
-        component = {np.dtype("<f4"): _FLOAT, np.dtype("<u2"): _UNSIGNED_SHORT,
-                     np.dtype("<u4"): _UNSIGNED_INT}[data.dtype]
+        component = {np.dtype("<f4"): codes.FLOAT, np.dtype("<u2"): codes.UNSIGNED_SHORT,
+                     np.dtype("<u4"): codes.UNSIGNED_INT}[data.dtype]
         accessor = {"bufferView": self.add_view(data, target, kind), "componentType": component,
                     "count": len(data), "type": _TYPES[data.shape[1] if data.ndim == 2 else 1], **fields}
         self.accessors.append(accessor)
@@ -209,9 +237,13 @@ class _Builder:
             extras = scene.part_extras[part_index] if scene.part_extras else None
             levels = scene.part_lods[part_index] if scene.part_lods else ()
             two = bool(scene.double_sided[part_index]) if scene.double_sided else False
-            mesh, origin, lods = _add_mesh(self, scene.parts[part_index], scene.materials, extras,
-                                           tuple(p for p, _ in levels), two)
+            part = scene.parts[part_index]
+            mesh, origin, lods, written = _add_mesh(self, part, scene.materials, extras,
+                                                    tuple(p for p, _ in levels), two)
             self._mesh_of_part[part_index] = (mesh, origin)
+            if mesh is not None:
+                self.layout.append(MeshLayout(mesh=mesh, part=part_index, name=part.name,
+                                              origin_mm=origin, triangles=written))
             self._lods_of_part[part_index] = (lods, [c for _, c in levels])
         return self._mesh_of_part[part_index]
 
@@ -230,20 +262,22 @@ class _Builder:
                 lod_node["name"] = f"{node['name']} LOD{len(ids) + 1}"
             self.nodes.append(lod_node)
             ids.append(len(self.nodes) - 1)
-        node.setdefault("extensions", {})["MSFT_lod"] = {"ids": ids}
+        node.setdefault("extensions", {})[codes.MSFT_LOD] = {"ids": ids}
         # One threshold per level: level i (0 the full mesh) is drawn while the node covers
         # at least threshold[i] of the window; the last level is kept below that (0).
         thresholds = [_num(c) for c in coverage] + [0.0]
         for i in range(1, len(thresholds)):  # readers expect them strictly decreasing
             thresholds[i] = min(thresholds[i], thresholds[i - 1] * 0.999)
         node.setdefault("extras", {})["MSFT_screencoverage"] = thresholds
-        self.extensions.add("MSFT_lod")
+        self.extensions.add(codes.MSFT_LOD)
 
 
-def _build(scene: Scene, extras: dict | None) -> tuple[dict, list[bytes], dict]:
-    """The glTF JSON document (buffer without uri), the binary chunks, the byte counts."""
+def _build(scene: Scene, extras: dict | None, layout: list | None = None) -> tuple[dict, list[bytes], dict]:
+    """The glTF JSON document (buffer without uri), the binary chunks, the byte counts;
+    `layout`, where given, extended by each full-resolution mesh's `MeshLayout`."""
     b = _Builder()
     b.mm_per_repeat = float(scene.mm_per_repeat)
+    b.deviation = bool(scene.deviation_attribute)
     assert scene.up_axis in ("y", "z"), scene.up_axis
     roots = [_add_node_tree(b, scene, r, _Z_UP_TO_Y_UP if scene.up_axis == "z" else None)
              for r in scene.roots]
@@ -268,6 +302,8 @@ def _build(scene: Scene, extras: dict | None) -> tuple[dict, list[bytes], dict]:
         doc["extensionsUsed"] = sorted(b.extensions)
     if b.length:
         doc["buffers"] = [{"byteLength": b.length}]
+    if layout is not None:
+        layout.extend(b.layout)
     return doc, b.chunks, b.counts
 
 
@@ -403,11 +439,12 @@ def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
 
 
 def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | None = None,
-              lods: tuple = (), double_sided: bool = False) -> tuple[int | None, np.ndarray, list[int]]:
+              lods: tuple = (), double_sided: bool = False
+              ) -> tuple[int | None, np.ndarray, list[int], np.ndarray]:
     """Add the mesh of `part` and one mesh per level in `lods` (Parts over the same
     vertices, `prep.mesh.lod`); return (mesh index or None, origin mm, the levels' mesh
-    indices). A level's primitives reuse the full mesh's vertex accessors: it adds only an
-    index buffer."""
+    indices, the written triangles as `MeshLayout.triangles` holds them). A level's
+    primitives reuse the full mesh's vertex accessors: it adds only an index buffer."""
     tris = np.asarray(part.triangles, dtype=np.int64)
     tri_face = np.asarray(part.triangle_face)
     n_vertices = len(part.positions)
@@ -419,7 +456,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     keep = _nondegenerate(tris)
     tris, tri_face = tris[keep], tri_face[keep]
     if not len(tris):
-        return None, np.zeros(3), []  # a mesh needs >= 1 primitive; the node stays empty
+        return None, np.zeros(3), [], np.zeros(0, dtype=np.int64)  # a mesh needs >= 1 primitive
 
     positions = np.asarray(part.positions, dtype=np.float64)
     # Boolean masks instead of np.unique: O(n) rather than a sort, which dominated on
@@ -445,6 +482,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     remap = np.empty(n_vertices, dtype=np.int64)
     primitives = []
     by_group: dict[int, tuple[dict, np.ndarray]] = {}  # group -> (primitive, its vertices)
+    written = np.flatnonzero(keep)[order]  # part triangle of each written one, in file order
     for r, g in enumerate(appearance):
         sub = tris[order[bounds[r]:bounds[r + 1]]]
         in_use[:] = False
@@ -462,22 +500,26 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
         # without materials writes what it carries.
         want = preset.needs if preset is not None else None
         attributes = {
-            "POSITION": b.add_accessor(pos, _ARRAY_BUFFER, "POSITION",
+            "POSITION": b.add_accessor(pos, codes.ARRAY_BUFFER, "POSITION",
                                        min=[float(v) for v in pos.min(axis=0)],
                                        max=[float(v) for v in pos.max(axis=0)]),
-            "NORMAL": b.add_accessor(nrm, _ARRAY_BUFFER, "NORMAL"),
+            "NORMAL": b.add_accessor(nrm, codes.ARRAY_BUFFER, "NORMAL"),
         }
         if part.texcoord is not None and (want is None or want.texcoord):
             uv = np.asarray(part.texcoord, dtype=np.float64)[used]
             if not np.isfinite(uv).all():
                 raise PrepError(f"part {part.name!r} has non-finite texture coordinates")
-            attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), _ARRAY_BUFFER, "TEXCOORD_0")
+            attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), codes.ARRAY_BUFFER, "TEXCOORD_0")
         if part.tangent is not None and (want is None or want.tangent):
             attributes["TANGENT"] = b.add_accessor(_tangents(np.asarray(part.tangent)[used], nrm),
-                                                   _ARRAY_BUFFER, "TANGENT")
+                                                   codes.ARRAY_BUFFER, "TANGENT")
+        if b.deviation and part.triangle_deviation is not None:
+            dev = np.asarray(part.triangle_deviation)[written[bounds[r]:bounds[r + 1]]]
+            attributes[DEVIATION] = b.add_accessor(_vertex_deviation(dev, local, len(used)),
+                                                   codes.ARRAY_BUFFER, DEVIATION)
         primitives.append({
             "attributes": attributes,
-            "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices"),
+            "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices"),
             "material": b.material(rgba, preset, double_sided),
         })
         by_group[int(g)] = (primitives[-1], used)
@@ -502,14 +544,16 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
             local = np.searchsorted(used, sub)  # a level only uses its group's vertices
             assert (used[local] == sub).all(), "a level uses a vertex its group does not"
             idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
-            lod_prims.append({"attributes": prim["attributes"], "material": prim["material"],
-                              "indices": b.add_accessor(idx, _ELEMENT_ARRAY_BUFFER, "indices")})
+            # _DEVIATION tells of the full mesh's triangles, not of the level's: left out.
+            shared = {k: v for k, v in prim["attributes"].items() if k != DEVIATION}
+            lod_prims.append({"attributes": shared, "material": prim["material"],
+                              "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices")})
         lod_mesh: dict = {"primitives": lod_prims}
         if part.name:
             lod_mesh["name"] = f"{part.name} LOD{k}"
         b.meshes.append(lod_mesh)
         lod_meshes.append(len(b.meshes) - 1)
-    return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes
+    return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes, written
 
 
 def primitive_keys(part: Part) -> tuple[np.ndarray, np.ndarray]:
@@ -521,6 +565,19 @@ def primitive_keys(part: Part) -> tuple[np.ndarray, np.ndarray]:
     keys, face_group = np.unique(np.column_stack([_face_colors(part), face_mat]), axis=0,
                                  return_inverse=True)
     return keys, face_group.reshape(-1)
+
+
+def _vertex_deviation(triangle_mm: np.ndarray, local: np.ndarray, n: int) -> np.ndarray:
+    """(n,) float32 mm, _DEVIATION: per vertex of a primitive the largest deviation of its
+    triangles there (`local` (k, 3) its triangles, `triangle_mm` (k,) theirs, NaN where not
+    measured); DEVIATION_UNMEASURED where none of a vertex's triangles was measured. No NaN:
+    glTF accessors must hold finite floats (the validator's ACCESSOR_INVALID_FLOAT)."""
+    d = np.where(np.isnan(triangle_mm), -np.inf, np.asarray(triangle_mm, dtype=np.float64))
+    out = np.full(n, -np.inf)
+    for c in range(3):
+        np.maximum.at(out, local[:, c], d)
+    out[out == -np.inf] = DEVIATION_UNMEASURED
+    return out.astype("<f4")
 
 
 def _nondegenerate(tris: np.ndarray) -> np.ndarray:
@@ -597,13 +654,12 @@ def _hex_name(rgba: tuple[float, float, float, float]) -> str:
     return name + f"{int(round(255 * rgba[3])):02x}" if rgba[3] < 1 else name
 
 
-_NEAREST, _LINEAR, _LINEAR_MIPMAP_LINEAR = 9728, 9729, 9987
-_CLAMP, _REPEAT = 33071, 10497
-# Lookups indexed by dot products must not wrap around at 0 and 1; surface detail tiles.
-_LOOKUP = (_LINEAR, _LINEAR, _CLAMP, _CLAMP)
-_TILED = (_LINEAR, _LINEAR_MIPMAP_LINEAR, _REPEAT, _REPEAT)
+# Samplers as (magFilter, minFilter, wrapS, wrapT). Lookups indexed by dot products must not
+# wrap around at 0 and 1; surface detail tiles.
+_LOOKUP = (codes.LINEAR, codes.LINEAR, codes.CLAMP_TO_EDGE, codes.CLAMP_TO_EDGE)
+_TILED = (codes.LINEAR, codes.LINEAR_MIPMAP_LINEAR, codes.REPEAT, codes.REPEAT)
 # Flakes are single texels: magnified they stay crisp sparkles, not blurred blobs.
-_FLAKES = (_NEAREST, _LINEAR_MIPMAP_LINEAR, _REPEAT, _REPEAT)
+_FLAKES = (codes.NEAREST, codes.LINEAR_MIPMAP_LINEAR, codes.REPEAT, codes.REPEAT)
 _FLAKE_TEXELS = 128
 _PEEL_TEXELS = 128
 _LUT_TEXELS = 64
@@ -677,8 +733,8 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
     if preset.model == "ndf":
         roughness, strength, rotation = anisotropy_of(preset)
         pbr["roughnessFactor"] = _num(roughness)
-        ext["KHR_materials_anisotropy"] = {"anisotropyStrength": _num(strength),
-                                           "anisotropyRotation": _num(rotation)}
+        ext[codes.KHR_MATERIALS_ANISOTROPY] = {"anisotropyStrength": _num(strength),
+                                               "anisotropyRotation": _num(rotation)}
         if preset.ndf_texture is None:
             png = _png(b, "ndf", preset.ndf_size, preset.ndf_sigma_t, preset.ndf_sigma_b,
                        preset.ndf_angle_deg)
@@ -691,22 +747,22 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
                "specular": _rgb([preset.specular] * 3)}
         if preset.ndf_texture is None:
             ndf.update(sigmaT=_num(preset.ndf_sigma_t), sigmaB=_num(preset.ndf_sigma_b))
-        ext["PREP_materials_shading"] = {"model": "ndf", "ndf": ndf}
+        ext[codes.PREP_MATERIALS_SHADING] = {"model": "ndf", "ndf": ndf}
     elif preset.model == "paint":
         peel_tiling = b.mm_per_repeat / preset.orange_peel_mm
         flake_tiling = b.mm_per_repeat / (preset.flake_size_mm * _FLAKE_TEXELS)
         peel = b.texture(_png(b, "peel", preset.orange_peel_deg), _TILED)
         flakes = b.texture(_png(b, "flakes", preset.flake_coverage, preset.flake_spread_deg), _FLAKES)
         lut = b.texture(_png(b, "lut", tuple(rgba[:3])), _LOOKUP)
-        ext["KHR_materials_clearcoat"] = {
+        ext[codes.KHR_MATERIALS_CLEARCOAT] = {
             "clearcoatFactor": _num(preset.clearcoat),
             "clearcoatRoughnessFactor": _num(preset.clearcoat_roughness),
             "clearcoatNormalTexture": {"index": peel, "texCoord": 0, "extensions": {
-                "KHR_texture_transform": {"scale": [_num(peel_tiling)] * 2}}},
+                codes.KHR_TEXTURE_TRANSFORM: {"scale": [_num(peel_tiling)] * 2}}},
         }
-        b.extensions.add("KHR_texture_transform")
-        ior = preset.ior if preset.ior is not None else 1.5
-        ext["PREP_materials_shading"] = {"model": "paint", "paint": {
+        b.extensions.add(codes.KHR_TEXTURE_TRANSFORM)
+        ior = preset.ior if preset.ior is not None else codes.IOR_DEFAULT
+        ext[codes.PREP_MATERIALS_SHADING] = {"model": "paint", "paint": {
             "baseColorLUT": {"index": lut},
             "specularColor": _rgb([1.0] * 3), "specularExponent": _num(preset.specular_exponent),
             "flakeNormalTexture": {"index": flakes, "texCoord": 0},
@@ -721,12 +777,13 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
             "environmentScale": _num(preset.environment_scale),
         }}
     elif preset.clearcoat > 0:
-        ext["KHR_materials_clearcoat"] = {"clearcoatFactor": _num(preset.clearcoat),
-                                          "clearcoatRoughnessFactor": _num(preset.clearcoat_roughness)}
+        ext[codes.KHR_MATERIALS_CLEARCOAT] = {
+            "clearcoatFactor": _num(preset.clearcoat),
+            "clearcoatRoughnessFactor": _num(preset.clearcoat_roughness)}
     if preset.transmission > 0:
-        ext["KHR_materials_transmission"] = {"transmissionFactor": _num(preset.transmission)}
-    if preset.ior is not None and preset.ior != 1.5:  # 1.5 is glTF's value without it
-        ext["KHR_materials_ior"] = {"ior": _num(preset.ior)}
+        ext[codes.KHR_MATERIALS_TRANSMISSION] = {"transmissionFactor": _num(preset.transmission)}
+    if preset.ior is not None and preset.ior != codes.IOR_DEFAULT:  # glTF's value without it
+        ext[codes.KHR_MATERIALS_IOR] = {"ior": _num(preset.ior)}
     if rgba[3] < 1:
         material["alphaMode"] = "BLEND"
     if ext:
@@ -738,35 +795,32 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
 # --------------------------------------------------------------------------- files
 
 
-def write_gltf(scene: Scene, path: str | os.PathLike, *, extras: dict | None = None) -> dict:
+def write_gltf(scene: Scene, path: str | os.PathLike, *, extras: dict | None = None,
+               layout: list | None = None) -> dict:
     """Write `scene` as `path` (.gltf JSON) plus `path` with suffix .bin beside it; return
-    byte counts as `write_glb` does ("total" is both files together).
+    byte counts as `write_glb` does ("total" is both files together; `layout` as there).
 
-    The .bin is written first and the .gltf last, each atomically, so a .gltf that exists
-    always finds its buffer; a failure on the .gltf removes the .bin it just wrote.
+    The two replace the old pair together or not at all (`write_set_atomically`): both
+    are written to temp files first, so a failed write (a full disk) leaves the last
+    run's .gltf with its own .bin; the .bin is renamed first, the .gltf last.
     """
     from urllib.parse import quote
 
     path = Path(path)
-    doc, chunks, counts = _build(scene, extras)
+    doc, chunks, counts = _build(scene, extras, layout)
     bin_path = path.with_suffix(".bin")
-    wrote_bin = False
+    files = []
     if chunks:
         doc["buffers"][0]["uri"] = quote(bin_path.name)  # a URI: spaces and % escaped
-        write_atomically(bin_path, chunks, what="glTF buffer")
-        wrote_bin = True
+        files.append((bin_path, chunks))
     json_bytes = _json_bytes(doc)
-    try:
-        write_atomically(path, [json_bytes], what="glTF")
-    except BaseException:
-        if wrote_bin:
-            bin_path.unlink(missing_ok=True)
-        raise
+    files.append((path, [json_bytes]))
+    write_set_atomically(files, what="glTF")
     return dict(counts, json=len(json_bytes), total=len(json_bytes) + sum(len(c) for c in chunks))
 
 
 def write_scene(scene: Scene, path: str | os.PathLike, *, fmt: str = "glb",
-                extras: dict | None = None) -> dict:
+                extras: dict | None = None, layout: list | None = None) -> dict:
     """`write_glb` or `write_gltf` by `fmt` ("glb" or "gltf")."""
     assert fmt in ("glb", "gltf"), fmt
-    return (write_glb if fmt == "glb" else write_gltf)(scene, path, extras=extras)
+    return (write_glb if fmt == "glb" else write_gltf)(scene, path, extras=extras, layout=layout)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import multiprocessing
 import os
 import re
@@ -23,8 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from prep import __version__
-from prep.atomic import write_atomically
-from prep.errors import PrepError
+from prep.atomic import claim_output_dir, write_atomically
+from prep.errors import ConfigError, PrepError
 
 
 def output_names(files: list[Path], suffix: str = ".glb") -> list[str]:
@@ -39,7 +40,7 @@ def output_names(files: list[Path], suffix: str = ".glb") -> list[str]:
     return names
 
 def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, progress=None,
-              started=None, force: bool = False) -> dict:
+              started=None, force: bool = False, skipped=()) -> dict:
     """Convert every file, `jobs` at a time; write OUT/report.json (and report.html).
 
     Files whose content, settings and prep version match the last run's and whose outputs
@@ -49,12 +50,27 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     both a worker that dies (a segfault inside OCCT) or runs past
     `settings.jobs.part_timeout_s` fails its file only. `progress(entry)` is called as each file
     finishes, `started(source)` as each one starts on a local worker.
-    """
-    from prep.jobs import cache
-    from prep.report.records import Report, Totals, entry_from_dict
 
-    out_dir.mkdir(parents=True, exist_ok=True)
+    One batch at a time per OUT: OUT is checked and locked first (`prep.atomic.
+    claim_output_dir`; ConfigError, exit 2, for a file, a path under a file, a dangling
+    link, or a lock another batch holds). `skipped` ((path, reason) pairs, from
+    `find_cad_files`) get "skipped" entries. No output replaces an input. A cache record
+    or report.html that cannot be written is a line in the report's "write_errors" (and a
+    warning on stderr), not the end of the batch.
+    """
+    with claim_output_dir(out_dir):
+        return _run_batch(files, Path(out_dir), settings, jobs=jobs, progress=progress, started=started,
+                          force=force, skipped=skipped)
+
+
+def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force, skipped) -> dict:
+    from prep.jobs import cache
+    from prep.report.records import FailedFile, Report, SkippedPath, Totals, entry_from_dict
+
     _remove_stale_temps(out_dir)
+    _check_report_paths(files, out_dir)
+    write_errors: list[str] = []
+    inputs = {os.path.realpath(f) for f in files}
     names = output_names(files, "." + settings.output.gltf_format)
     results: dict[str, dict] = {}
     keys: dict[str, str | None] = {}
@@ -73,7 +89,10 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
         if fresh and entry.get("output") is not None and settings.jobs.cache:
             k = keys.get(entry["source"])
             if entry["status"] == "ok" and k is not None:
-                cache.store(entry["output"], k, entry, contents.get(entry["source"]), resolved)
+                try:
+                    cache.store(entry["output"], k, entry, contents.get(entry["source"]), resolved)
+                except (PrepError, OSError) as err:  # the output stands; the next run redoes it
+                    _write_error(write_errors, f"cache record not written (converted again next run): {err}")
         results[entry["source"]] = entry
         if progress:
             progress(entry)
@@ -81,6 +100,11 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     todo = []
     for f, n in zip(files, names):
         src, out = str(f), str(out_dir / n)
+        clash = next((p for p in cache.outputs_of(out) if os.path.realpath(p) in inputs), None)
+        if clash is not None:
+            finish(FailedFile(source=src, error=f"{src}: not converted: its output {clash} would overwrite "
+                              "an input; rename the input or choose another -o", seconds=0.0).to_dict())
+            continue
         if settings.jobs.cache:
             t_k = time.perf_counter()
             try:
@@ -105,6 +129,9 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
 
         run_local(todo, jobs, timeout, finish, started)
     parts = [results[str(f)] for f in files]
+    for path, why in skipped:
+        _log.warning("skipped: %s: %s", path, why)
+        parts.append(SkippedPath(source=str(path), error=f"{path}: skipped: {why}").to_dict())
     if settings.output.preview_images:
         _write_previews(parts, out_dir, settings)
     if settings.output.validate_gltf:
@@ -112,12 +139,36 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
     records = tuple(entry_from_dict(p) for p in parts)
     report = Report(prep_version=__version__, settings=_settings_dict(settings),
                     totals=Totals.of(records, time.perf_counter() - t0), parts=records).to_dict()
-    write_json_atomic(out_dir / "report.json", report)
     if settings.output.report_html:
         from prep.report.html import write_html
 
-        write_html(report, out_dir / "report.html")
+        try:
+            write_html(report, out_dir / "report.html")
+        except PrepError as err:  # report.json (below) still holds everything the page shows
+            _write_error(write_errors, f"report.html not written: {err}")
+    if write_errors:
+        report["write_errors"] = list(write_errors)
+    write_json_atomic(out_dir / "report.json", report)
     return report
+
+
+_log = logging.getLogger(__name__)
+REPORT_FILES = ("report.json", "report.html")
+
+
+def _write_error(errors: list[str], message: str) -> None:
+    message = " ".join(message.split())
+    errors.append(message)
+    _log.warning("%s", message)
+
+
+def _check_report_paths(files, out_dir: Path) -> None:
+    """ConfigError where an input is the run's own report.json or report.html: writing
+    the report would destroy it."""
+    reports = {os.path.realpath(out_dir / name) for name in REPORT_FILES}
+    for f in files:
+        if os.path.realpath(f) in reports:
+            raise ConfigError(f"input {f} would be overwritten by the run's report; move it or choose another -o")
 
 
 def _validate_outputs(parts: list[dict]) -> None:

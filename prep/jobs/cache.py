@@ -58,9 +58,12 @@ def keys(source: str | os.PathLike, settings) -> tuple[str, str]:
 
 
 def outputs_of(output: str | os.PathLike) -> list[Path]:
-    """The files a conversion to `output` writes: the .glb, or the .gltf and its .bin."""
+    """The files a conversion to `output` may write: the .glb, or the .gltf and its .bin;
+    then the inspection sidecar (`prep.report.inspect.sidecar_path`), written with report_3d."""
+    from prep.report.inspect import sidecar_path
+
     out = Path(output)
-    return [out, out.with_suffix(".bin")] if out.suffix == ".gltf" else [out]
+    return ([out, out.with_suffix(".bin")] if out.suffix == ".gltf" else [out]) + [sidecar_path(out)]
 
 
 def _record_path(output: str | os.PathLike) -> Path:
@@ -93,7 +96,12 @@ def find(output: str | os.PathLike, cache_key: str, content: str) -> tuple[dict 
     if not (exact or near) or not _readable(entry):
         return None, None
     files = record.get("outputs", {})
-    for path in outputs_of(output):
+    *written, side = outputs_of(output)
+    # A sidecar the record lacks was not written (report_3d off, itself in the key): then
+    # none may have appeared since either.
+    if side.name not in files and side.exists():
+        return None, None
+    for path in written + ([side] if side.name in files else []):
         want = files.get(path.name)
         if not path.is_file() or want is None or want != file_digest(path):
             return None, None

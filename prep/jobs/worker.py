@@ -2,41 +2,168 @@
 
 In:  tasks (source, output, settings[, cache hint]), a worker count, a per-file timeout.
 Out: each file's report entry, passed to the caller's `finish` as it completes; a worker
-     that crashed (a segfault inside OCCT) or ran past the timeout gives a failed entry.
+     that crashed (a segfault inside OCCT: the signal is named), ran past the timeout or
+     could not start gives a failed entry.
 Units: seconds, MB.
 
 Each file runs in a separate process: OCCT can crash or hang on bad data, and a crash
 must cost one file, not the batch.
+
+A worker never outlives its batch, however the batch ends (kill -9, killpg, `timeout`):
+  * the kernel kills it when the batch dies (PR_SET_PDEATHSIG, where the batch started it
+    from its main thread: the signal follows the thread that started the process), and
+    kills its sewing child when it dies (the same, set in every child it forks);
+  * a guardian process forked at its start (pure Python, so no OCCT call can hold it up)
+    kills the worker's whole process group (the worker, the sewing child, the xatlas
+    process) within GUARD_PERIOD_S when the batch or the worker is gone, or when a file
+    runs PART_TIMEOUT_GRACE_S past the part timeout, which so holds with nobody watching;
+  * a write the worker finishes after all is refused (`prep.atomic.writes_only_for`).
 """
 
 from __future__ import annotations
 
+import contextlib
+import mmap
 import multiprocessing
 import os
 import signal
+import struct
+import sys
+import threading
 import time
 
 from prep.pipeline import convert_file
 
+GUARD_PERIOD_S = 0.25
+# The batch kills a file at the part timeout; the guardian only when the batch has not
+# (it is gone, or stuck): later, so that the batch's own "timed out" entry comes first.
+PART_TIMEOUT_GRACE_S = 5.0
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
-def worker_main(conn) -> None:
-    """Worker process: convert the files it is sent until it gets None."""
+
+def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False) -> None:
+    """Worker process: convert the files it is sent until it gets None. `batch_pid` is
+    the batch process that started it (None: no guardian, as before); `die_with_batch`
+    asks the kernel to kill it when the batch dies."""
     # Its own process group, so that killing the worker also kills the sewing child it
     # may have forked (prep.kernel.sew.sew's time bound), which would otherwise run on.
     os.setpgrp()
+    deadline = None
+    if batch_pid is not None:
+        if die_with_batch:
+            _die_with_parent()
+        if os.getppid() != batch_pid:
+            return  # the batch died while this process started
+        deadline = _Deadline()
+        _start_guardian(batch_pid, deadline, conn.fileno())
+        from prep.atomic import writes_only_for
+
+        writes_only_for(batch_pid)
+        # The sewing child (a fork) dies with this worker, not just with the guardian.
+        os.register_at_fork(after_in_child=_die_with_parent)
     while True:
         try:
-            task = conn.recv()
+            message = conn.recv()
         except (EOFError, OSError):
             return  # the parent is gone (a Dask worker shut down): nothing left to do
-        if task is None:
+        if message is None:
             return
+        task, timeout = message
         limit_memory(task[2].jobs.memory_limit_mb)
+        if deadline is not None:
+            deadline.set(time.monotonic() + timeout + PART_TIMEOUT_GRACE_S)
         try:
             entry = convert_file(*task)
         except MemoryError:  # raised outside convert_file's own handler (while reporting)
             entry = failed_entry(task[0], f"{task[0]}: out of memory", None)
+        if deadline is not None:
+            deadline.set(0.0)
         conn.send(entry)
+
+
+def _die_with_parent() -> None:
+    """Ask the kernel for SIGKILL when the parent dies (Linux; elsewhere the guardian does
+    it alone)."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    with contextlib.suppress(OSError, AttributeError):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+
+
+class _Deadline:
+    """A monotonic time shared with the guardian (an anonymous shared mapping survives the
+    fork); 0 while no file is being converted."""
+
+    def __init__(self):
+        self._map = mmap.mmap(-1, 8)  # MAP_SHARED | MAP_ANONYMOUS
+        self.set(0.0)
+
+    def set(self, t: float) -> None:
+        self._map[:8] = struct.pack("d", t)
+
+    def get(self) -> float:
+        return struct.unpack("d", self._map[:8])[0]
+
+
+def _start_guardian(batch_pid: int, deadline: _Deadline, conn_fd: int) -> None:
+    worker = os.getpid()
+    pid = os.fork()
+    if pid:
+        return
+    # The guardian: the worker's end of the batch's pipe must close when the worker dies,
+    # or the batch would not see the crash until the guardian went too.
+    try:
+        os.close(conn_fd)
+        while True:
+            time.sleep(GUARD_PERIOD_S)
+            if os.getppid() != worker:
+                break  # the worker is gone (crashed, killed, or finished)
+            if not _batch_alive(worker, batch_pid):
+                break  # the batch is gone: the worker was reparented
+            t = deadline.get()
+            if t and time.monotonic() > t:
+                break  # past the part timeout and nobody killed it
+        if os.getpgid(0) == worker:
+            os.killpg(worker, signal.SIGKILL)  # the worker's group, this process too
+        else:  # setpgrp failed: the group may be the batch's own, so only the worker
+            os.kill(worker, signal.SIGKILL)
+    finally:
+        os._exit(0)
+
+
+def _batch_alive(worker: int, batch_pid: int) -> bool:
+    """Whether the worker's parent is still the batch: /proc's record of the worker's
+    parent, which changes the moment the batch dies (a batch not yet reaped by its own
+    parent still answers kill(pid, 0)); where there is no /proc, kill(pid, 0)."""
+    try:
+        with open(f"/proc/{worker}/stat", "rb") as fh:
+            stat = fh.read()
+        # "pid (comm) state ppid ...": comm may hold spaces and parentheses.
+        return int(stat[stat.rindex(b")") + 2:].split()[1]) == batch_pid
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        os.kill(batch_pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
+def exit_reason(code: int | None) -> str:
+    """A worker's exit code in words: "signal SIGSEGV", "exit code 1"."""
+    if code is None:
+        return "no exit status"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = str(-code)
+        return f"signal {name}"
+    return f"exit code {code}"
 
 
 def limit_memory(limit_mb: float | None) -> None:
@@ -79,34 +206,53 @@ class Slot:
         self.task = None
         self.started = 0.0
 
-    def start(self, task) -> None:
+    def start(self, task, timeout: float = float("inf")) -> None:
+        """Send `task` to the worker (started first where there is none); `timeout` is the
+        part timeout, which the worker's guardian holds it to. Raises OSError (or another
+        multiprocessing error) when no worker process can be started."""
         if self.proc is None or not self.proc.is_alive():
             parent, child = self.ctx.Pipe()
             # Not a daemon: a daemonic process may not fork the sewing child. run_batch
             # stops every worker in its `finally`, so none outlives the batch.
-            self.proc = self.ctx.Process(target=worker_main, args=(child,), daemon=False)
-            self.proc.start()
-            child.close()
-            self.conn = parent
-        self.conn.send(task)
+            main = threading.current_thread() is threading.main_thread()
+            proc = self.ctx.Process(target=worker_main, args=(child, os.getpid(), main), daemon=False)
+            try:
+                proc.start()
+            finally:
+                child.close()
+            self.proc, self.conn = proc, parent
+        self.conn.send((task, timeout))
         self.task = task
         self.started = time.monotonic()
 
     def kill(self) -> None:
         if self.proc is not None:
+            pid = self.proc.pid
             try:
-                os.killpg(self.proc.pid, signal.SIGKILL)  # the worker and its children
+                os.killpg(pid, signal.SIGKILL)  # the worker and its children
             except (ProcessLookupError, PermissionError):
                 pass  # the group is gone already (or was never made: died at start)
             self.proc.kill()
             self.proc.join()
+            from prep.kernel.formats import remove_gz_copies
+
+            remove_gz_copies(pid)  # a gzip input it was unpacking when it died
         self.proc = self.conn = self.task = None
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.is_alive():
-            self.conn.send(None)
-            self.proc.join(timeout=10)
+            with contextlib.suppress(OSError):  # it may die meanwhile: kill() copes
+                self.conn.send(None)
+                self.proc.join(timeout=10)
         self.kill()
+
+    def exit_code(self) -> int | None:
+        """The worker's exit code once it has ended (a crash closes the pipe a moment
+        before the process is gone)."""
+        if self.proc is None:
+            return None
+        self.proc.join(timeout=5)
+        return self.proc.exitcode
 
 
 def failed_entry(src: str, error: str, seconds: float | None) -> dict:
@@ -122,6 +268,9 @@ def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=Non
     `slots`, which are then kept running for the caller's next call."""
     from multiprocessing.connection import wait
 
+    from prep.kernel.formats import remove_gz_copies
+
+    remove_gz_copies()  # left by the workers of a batch that was killed
     pending = list(reversed(tasks))  # pop() from the end keeps the input order
     keep = slots is not None
     if slots is None:
@@ -131,11 +280,21 @@ def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=Non
     try:
         while pending or any(s.task for s in slots):
             for slot in slots:
-                if slot.task is None and pending:
-                    slot.start(pending.pop())
+                while slot.task is None and pending:
+                    task = pending.pop()
+                    try:
+                        slot.start(task, timeout)
+                    except Exception as err:  # fork/exec failed: no process, so no file converts here
+                        slot.kill()
+                        why = " ".join(str(err).split()) or type(err).__name__
+                        finish(failed_entry(task[0], f"{task[0]}: could not start a worker process "
+                                            f"({type(err).__name__}: {why})", None))
+                        continue
                     if started:
                         started(slot.task[0])
             busy = [s for s in slots if s.task]
+            if not busy:
+                continue
             now = time.monotonic()
             next_deadline = min(s.started + timeout for s in busy)
             ready = wait([s.conn for s in busy], timeout=max(0.0, min(next_deadline - now, 5.0)))
@@ -145,12 +304,19 @@ def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=Non
                     try:
                         entry = slot.conn.recv()
                     except (EOFError, OSError):
-                        code = slot.proc.exitcode if slot.proc else None
+                        late = time.monotonic() - slot.started > timeout
+                        code = slot.exit_code()
                         limit = slot.task[2].jobs.memory_limit_mb
                         slot.kill()
+                        if late:  # its guardian killed it: the batch was held up past the deadline
+                            finish(failed_entry(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
+                                                "the worker was killed", timeout))
+                            continue
                         why = (f"; memory_limit_mb is {limit:g}, so it may have run out of memory"
                                if limit else "")
-                        finish(failed_entry(src, f"{src}: the worker process crashed (exit code {code}) "
+                        if code == -signal.SIGKILL and not limit:
+                            why = "; killed from outside the batch (the kernel's out-of-memory killer?)"
+                        finish(failed_entry(src, f"{src}: the worker process crashed ({exit_reason(code)}) "
                                             f"inside OCCT on this file{why}", None))
                         continue
                     slot.task = None

@@ -4,7 +4,10 @@ In:  a file path; the format is recognised by content (the extension is only a h
      gzip-compressed files are unpacked first.
 Out: `CadModel`: the assembly tree (`prep.mesh.part.Node`, leaves referencing prototypes), the
      prototypes (`CadPrototype`: an OCCT shape, its faces in a fixed order, names, colours),
-     the file's own unit and its worst edge tolerance.
+     the file's own unit and its worst edge tolerance, and what was lost on the way
+     (`TransferCheck`: entities OCCT could not read, references to entities that are not
+     there, faces that did not transfer). A file that lost any is refused
+     (`PartialFileError`) unless the caller allows partial files.
 Units: millimetres. The XCAF document's length unit is set to mm, so OCCT scales the file's
 unit (inch, metre, ...) while transferring.
 
@@ -14,24 +17,29 @@ The stages that need the exact B-rep (this module, `prep.kernel.sew`, `prep.kern
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import os
 import re
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from OCP.BRep import BRep_Builder
+from OCP.BRep import BRep_Builder, BRep_Tool
 from OCP.IFSelect import IFSelect_ReturnStatus
 from OCP.IGESCAFControl import IGESCAFControl_Reader
-from OCP.Interface import Interface_Static
+from OCP.IGESData import IGESData_UndefinedEntity
+from OCP.IGESGeom import IGESGeom_BoundedSurface, IGESGeom_TrimmedSurface
+from OCP.IGESSolid import IGESSolid_Face
+from OCP.Interface import Interface_CheckTool, Interface_Static
 from OCP.Message import Message, Message_Gravity
 from OCP.Quantity import Quantity_ColorRGBA
 from OCP.ShapeAnalysis import ShapeAnalysis_ShapeTolerance
 from OCP.STEPCAFControl import STEPCAFControl_Reader
+from OCP.StepGeom import StepGeom_GeometricRepresentationItem
+from OCP.StepShape import StepShape_FaceSurface, StepShape_TopologicalRepresentationItem
 from OCP.TCollection import TCollection_AsciiString, TCollection_ExtendedString
 from OCP.TColStd import TColStd_SequenceOfAsciiString
 from OCP.TDataStd import TDataStd_Name
@@ -45,8 +53,8 @@ from OCP.TopTools import TopTools_IndexedMapOfShape
 from OCP.XCAFDoc import (XCAFDoc_ColorTool, XCAFDoc_ColorType, XCAFDoc_DocumentTool, XCAFDoc_LayerTool,
                         XCAFDoc_ShapeTool)
 
-from prep.errors import CadReadError
-from prep.kernel.formats import sniff_format
+from prep.errors import CadReadError, PartialFileError
+from prep.kernel.formats import gz_temp_dir, sniff_format
 from prep.mesh.part import Node
 
 # OCCT's translators print progress ("Total number of loaded entities") to stdout, which
@@ -104,6 +112,222 @@ class CadModel:
     roots: tuple[int, ...]
     prototypes: tuple[CadPrototype, ...]
     max_edge_tolerance_mm: float
+    partial: dict | None = None  # `TransferCheck.as_dict()` of a partial file read anyway
+
+
+# --------------------------------------------------------------------------- what was lost
+
+# Messages kept per file, and the length of each (one line in the report).
+MAX_MESSAGES = 5
+MAX_MESSAGE_CHARS = 160
+# Transfer-check messages that mean the translator dropped the entity. Its other failures
+# and warnings are repairs it made ("This edge has null arc length", "Edges were
+# intersecting, corrected"), which good files in the corpus carry too.
+_DROPPED = ("not translated", "exception", "not mapped", "is incorrect")
+
+
+@dataclass(frozen=True)
+class TransferCheck:
+    """What OCCT read and transferred from a file, against what the file declares.
+
+    Attributes (counts of entities, faces):
+        entities: entities in the file as OCCT parsed it.
+        unreadable: entities dropped for a syntax error (STEP "Undefined Parsing").
+        unknown_types: (IGES) entities of a standard type number OCCT does not know.
+        unresolved_references: references to entities the file does not hold, or (STEP)
+            that geometry or topology makes to an entity of a type it cannot take.
+        transfer_failures: entities the translator gave up on (its check list).
+        faces_declared: face entities in the file (STEP ADVANCED_FACE / FACE_SURFACE;
+            IGES 143, 144, 510); None before the transfer.
+        faces_transferred: distinct faces in the transferred shapes; None before it.
+        faces_without_geometry: transferred faces with neither a surface nor a triangulation.
+        messages: the first `MAX_MESSAGES` of OCCT's messages about the losses.
+    """
+
+    entities: int
+    unreadable: int = 0
+    unknown_types: int = 0
+    unresolved_references: int = 0
+    transfer_failures: int = 0
+    faces_declared: int | None = None
+    faces_transferred: int | None = None
+    faces_without_geometry: int = 0
+    messages: tuple[str, ...] = ()
+
+    @property
+    def faces_lost(self) -> int:
+        if self.faces_declared is None or self.faces_transferred is None:
+            return 0
+        # ShapeFix may split a face in two (seen in the corpus); only fewer is a loss.
+        return max(0, self.faces_declared - self.faces_transferred)
+
+    @property
+    def lost(self) -> int:
+        return (self.unreadable + self.unknown_types + self.unresolved_references
+                + self.transfer_failures + self.faces_lost + self.faces_without_geometry)
+
+    def summary(self) -> str:
+        parts = [(self.unreadable, "unreadable entit{}", "y", "ies"),
+                 (self.unknown_types, "entit{} of unknown type", "y", "ies"),
+                 (self.unresolved_references, "unresolved or mistyped reference{}", "", "s"),
+                 (self.transfer_failures, "entit{} not transferred", "y", "ies"),
+                 (self.faces_without_geometry, "face{} without geometry", "", "s")]
+        words = [f"{n} {text.format(one if n == 1 else many)}" for n, text, one, many in parts if n]
+        if self.faces_lost:
+            words.append(f"{self.faces_lost} of {self.faces_declared} faces not transferred")
+        return ", ".join(words)
+
+    def as_dict(self) -> dict:
+        """The report's "partial" entry: the counts, `lost`, and the first messages."""
+        return {"entities": self.entities, "lost": self.lost, "unreadable": self.unreadable,
+                "unknown_types": self.unknown_types, "unresolved_references": self.unresolved_references,
+                "transfer_failures": self.transfer_failures, "faces_declared": self.faces_declared,
+                "faces_transferred": self.faces_transferred, "faces_lost": self.faces_lost,
+                "faces_without_geometry": self.faces_without_geometry, "messages": list(self.messages)}
+
+
+def partial_allowed(settings) -> bool:
+    """Whether `settings` let a file that lost entities convert (`jobs.allow_partial`,
+    default false); the one place that reads the switch."""
+    return bool(getattr(getattr(settings, "jobs", None), "allow_partial", False))
+
+
+def _one_line(text: str) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= MAX_MESSAGE_CHARS else text[:MAX_MESSAGE_CHARS - 3] + "..."
+
+
+def _load_check(model, fmt: str) -> TransferCheck:
+    """The losses OCCT's reader saw while parsing, before any transfer.
+
+    STEP: the parser files syntax errors and unresolved references in the model's global
+    check; a reference to an entity of the wrong or an unknown type (a misspelt type name)
+    is dropped with "Entity has illegal type" in the referring entity's own check. Only
+    geometry and topology count there: good corpus files carry entity types OCCT does not
+    know (PRE_DEFINED_MARKER, CHARACTERIZED_ITEM_WITHIN_REPRESENTATION: PMI and
+    presentation) and the illegal-type references to them, and thousands of repaired names
+    ("not a quoted String"), and lose no shape. IGES: its global check holds header
+    complaints only; an entity of an unknown standard type number is lost.
+    """
+    messages: list[str] = []
+    unreadable = unresolved = dropped = unknown = 0
+    if not model.NbEntities():
+        # An empty DATA section is a syntax error to the parser ("expecting ENTITY") but
+        # no entity lost: the transfer's "no entity" error says what the file is.
+        return TransferCheck(entities=0)
+    if fmt == "step":
+        check = model.GlobalCheck()
+        for i in range(1, check.NbFails() + 1):
+            text = check.CFail(i, True)
+            if "Unresolved Reference" in text:
+                unresolved += 1
+            elif "Parsing" in text or "syntax" in text:
+                unreadable += 1
+            else:
+                continue
+            messages.append(_one_line(text))
+        shape_kinds = [k.get_type_descriptor_s() for k in (StepGeom_GeometricRepresentationItem,
+                                                          StepShape_TopologicalRepresentationItem)]
+        checks = Interface_CheckTool(model).CheckList()
+        checks.Start()
+        while checks.More():
+            number, check = checks.Number(), checks.Value()
+            illegal = [check.CFail(i, True) for i in range(1, check.NbFails() + 1)
+                       if "illegal type" in check.CFail(i, True)]
+            if illegal and number > 0 and any(model.Value(number).IsKind(k) for k in shape_kinds):
+                dropped += len(illegal)
+                messages.extend(_one_line(f"{_step_id(number)}: {text}") for text in illegal)
+            checks.Next()
+    else:
+        entities = model.Entities()
+        entities.SelectType(IGESData_UndefinedEntity.get_type_descriptor_s(), True)
+        entities.Start()
+        while entities.More():
+            number = entities.Value().TypeNumber()
+            # 600-699 (macro instances) and 5000 up (implementor-defined) are no one's loss.
+            if number < 600 or 700 <= number < 5000:
+                unknown += 1
+                messages.append(f"unknown entity type {number}")
+            entities.Next()
+    return TransferCheck(entities=int(model.NbEntities()), unreadable=unreadable, unknown_types=unknown,
+                         unresolved_references=unresolved + dropped, messages=tuple(messages[:MAX_MESSAGES]))
+
+
+def _step_id(number: int) -> str:
+    # OCCT keeps neither the #id nor (here) the type name after reading: say where it is.
+    return f"entity {number} of the file"
+
+
+def _faces_declared(model, fmt: str) -> int:
+    entities = model.Entities()
+    if fmt == "step":
+        # FACE_SURFACE and its ADVANCED_FACE; not ORIENTED_FACE, which reuses another face.
+        return int(entities.NbTyped(StepShape_FaceSurface.get_type_descriptor_s()))
+    return int(sum(entities.NbTyped(t.get_type_descriptor_s())
+                   for t in (IGESGeom_TrimmedSurface, IGESGeom_BoundedSurface, IGESSolid_Face)))
+
+
+def _transfer_check(loaded: TransferCheck, model, process, fmt: str, prototypes) -> TransferCheck:
+    """`loaded` completed with what the transfer lost: the translator's dropped entities
+    and the faces declared against those in the prototypes."""
+    messages = list(loaded.messages)
+    failures = 0
+    checks = process.CheckList(False)  # False: failures and warnings both
+    checks.Start()
+    while checks.More():
+        check = checks.Value()
+        texts = [check.CFail(i, True) for i in range(1, check.NbFails() + 1)]
+        # Warnings too where the entity went: "Incorrect Oriented_Edge is not translated"
+        # (a misspelt type under an edge loop) is a warning, and so is "not mapped".
+        texts += [w for w in (check.CWarning(i, True) for i in range(1, check.NbWarnings() + 1))
+                  if "not mapped" in w or "not translated" in w]
+        for text in texts:
+            if any(key in text.lower() for key in _DROPPED):
+                failures += 1
+                messages.append(_one_line(f"transfer: {text}"))
+        checks.Next()
+    faces = TopTools_IndexedMapOfShape()
+    bare = 0
+    for proto in prototypes:
+        for face in proto.faces:
+            seen = faces.Extent()
+            faces.Add(face)  # one entry per distinct face (prototypes may share faces)
+            if faces.Extent() > seen and not _has_geometry(face):
+                bare += 1
+    declared = _faces_declared(model, fmt)
+    check = TransferCheck(entities=loaded.entities, unreadable=loaded.unreadable,
+                          unknown_types=loaded.unknown_types,
+                          unresolved_references=loaded.unresolved_references,
+                          transfer_failures=failures, faces_declared=declared,
+                          faces_transferred=int(faces.Extent()), faces_without_geometry=bare)
+    if check.faces_lost:
+        messages.append(f"{check.faces_lost} of {declared} faces in the file did not transfer")
+    if bare:
+        messages.append(f"{bare} faces have no surface and no triangulation")
+    return dataclasses.replace(check, messages=tuple(messages[:MAX_MESSAGES]))
+
+
+def _has_geometry(face) -> bool:
+    """A surface, or at least a triangulation (AP242 tessellated faces have only that).
+    OCP gives None for a null handle."""
+    loc = TopLoc_Location()
+    return (BRep_Tool.Surface_s(face, loc) is not None
+            or BRep_Tool.Triangulation_s(face, loc) is not None)
+
+
+def _read_error(message: str, path: str, check: TransferCheck) -> CadReadError:
+    """A file that gave nothing: a PartialFileError with the counts where it lost
+    entities on the way (allowed, and still nothing left), else a plain CadReadError."""
+    if check.lost:
+        return PartialFileError(message, path, partial=check.as_dict())
+    return CadReadError(message, path)
+
+
+def _refuse_partial(check: TransferCheck, path: str, allow_partial: bool) -> None:
+    if check.lost and not allow_partial:
+        first = f"; first: {check.messages[0]}" if check.messages else ""
+        raise PartialFileError(f"partial file: {check.summary()}{first} (allow_partial converts what "
+                               "was read)", path, partial=check.as_dict())
 
 
 # --------------------------------------------------------------------------- names
@@ -173,28 +397,22 @@ def _location_matrix(loc: TopLoc_Location) -> np.ndarray:
 
 # --------------------------------------------------------------------------- reading
 
-def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
+def read_cad(path: str | os.PathLike, *, codepage: str = "auto", allow_partial: bool = False) -> CadModel:
     """Read a STEP or IGES file through OCCT's XCAF into a `CadModel` in mm.
 
     Raises CadReadError (one line, naming the file) for empty, truncated, non-CAD or
-    unreadable files and for files that transfer no shape.
+    unreadable files and for files that transfer no shape; PartialFileError for a file
+    that lost entities (`TransferCheck`), unless `allow_partial`: then the model holds what
+    was read and its `partial` says what was not. A file whose parse already lost entities
+    is refused before the transfer, which can crash OCCT on such data (seen: a segfault
+    on a STEP file with four bytes changed).
     """
     path = str(path)
     fmt = sniff_format(path)
     if fmt == "gzip":
-        with tempfile.TemporaryDirectory(prefix="prep-gz-") as tmp:
-            plain = os.path.join(tmp, Path(path).stem)
-            try:
-                with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
-                    shutil.copyfileobj(src, dst)
-            except (OSError, EOFError) as err:
-                raise CadReadError(f"corrupt gzip data ({err})", path) from err
-            try:
-                model = read_cad(plain, codepage=codepage)
-            except CadReadError as err:  # name the file the user gave, not our temp copy
-                raise CadReadError(f"{err.reason} (inside the gzip data)", path) from err
-        return CadModel(path, model.format, model.unit, model.nodes, model.roots,
-                        model.prototypes, model.max_edge_tolerance_mm)
+        return _read_gzip(path, codepage, allow_partial)
+
+    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
 
     doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
     # Work in mm whatever the file says: OCCT scales on transfer to the document's unit.
@@ -214,12 +432,15 @@ def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
         raise CadReadError(f"OCCT could not parse the {fmt.upper()} file ({err})", path) from err
     if status != IFSelect_ReturnStatus.IFSelect_RetDone:
         raise CadReadError(f"OCCT could not parse the {fmt.upper()} file (status {status.name})", path)
+    xs_reader = reader.ChangeReader() if fmt == "step" else reader  # the XSControl_Reader
+    loaded = _load_check(xs_reader.Model(), fmt)
+    _refuse_partial(loaded, path, allow_partial)
     try:
         ok = reader.Transfer(doc)
     except Exception as err:
         raise CadReadError(f"OCCT failed to transfer the entities ({err})", path) from err
     if not ok:
-        raise CadReadError("no entity could be transferred to a shape (unreadable entities)", path)
+        raise _read_error("no entity could be transferred to a shape (unreadable entities)", path, loaded)
 
     unit = _file_unit(reader, fmt)
     shape_tool = XCAFDoc_DocumentTool.ShapeTool_s(doc.Main())
@@ -235,15 +456,41 @@ def read_cad(path: str | os.PathLike, *, codepage: str = "auto") -> CadModel:
             idx = builder.add_label(label, parent_color=None)
             if idx is not None:
                 builder.roots.append(idx)
+    check = _transfer_check(loaded, xs_reader.Model(), xs_reader.WS().TransferReader().TransientProcess(),
+                            fmt, builder.prototypes)
+    _refuse_partial(check, path, allow_partial)
     if not builder.prototypes:
-        raise CadReadError("file holds no surface geometry (zero faces after transfer)", path)
+        raise _read_error("file holds no surface geometry (zero faces after transfer)", path, check)
 
     tol = 0.0
     for proto in builder.prototypes:
         if proto.faces:
             tol = max(tol, ShapeAnalysis_ShapeTolerance().Tolerance(proto.shape, 1, TopAbs_EDGE))
     return CadModel(path, fmt, unit, tuple(builder.nodes), tuple(builder.roots),
-                    tuple(builder.prototypes), float(tol))
+                    tuple(builder.prototypes), float(tol), check.as_dict() if check.lost else None)
+
+
+def _read_gzip(path: str, codepage: str, allow_partial: bool) -> CadModel:
+    """Unpack a gzip input into a temp folder named after this process (so the batch can
+    remove it when it kills this worker mid-read: `prep.kernel.formats.remove_gz_copies`),
+    read it, and name the user's file in every message."""
+    tmp = gz_temp_dir()
+    try:
+        plain = os.path.join(tmp, Path(path).stem)
+        try:
+            with gzip.open(path, "rb") as src, open(plain, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+        except (OSError, EOFError) as err:
+            raise CadReadError(f"corrupt gzip data ({err})", path) from err
+        try:
+            model = read_cad(plain, codepage=codepage, allow_partial=allow_partial)
+        except PartialFileError as err:  # name the file the user gave, not our temp copy
+            raise PartialFileError(f"{err.reason} (inside the gzip data)", path, partial=err.partial) from err
+        except CadReadError as err:
+            raise CadReadError(f"{err.reason} (inside the gzip data)", path) from err
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dataclasses.replace(model, source=path)
 
 
 def _file_unit(reader, fmt: str) -> str:

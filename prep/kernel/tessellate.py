@@ -2,7 +2,8 @@
 faces that miss it.
 
 In:  a `CadPrototype` (OCCT shape, faces in a fixed order, colours) and `MeshSettings`.
-Out: a `prep.mesh.part.Part` (triangles per B-rep face, exact-surface normals and (u, v)) and a
+Out: a `prep.mesh.part.Part` (triangles per B-rep face, exact-surface normals and (u, v), each
+     triangle's measured deviation) and a
      `MeshReport` with the measured deviation against the exact surfaces.
 Units: mm for lengths, degrees for angles in settings (OCCT takes radians).
 
@@ -380,10 +381,13 @@ def distances(face, pts: np.ndarray, uvs: np.ndarray) -> np.ndarray | None:
     return out
 
 
-def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
+def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int, np.ndarray | None]:
     """Measure the triangles of `after` (a healed copy of `before`) that healing changed,
     against their faces' exact surfaces. Returns (max deviation mm over their centroid and
-    edge-midpoint samples, number of changed triangles).
+    edge-midpoint samples, number of changed triangles, `after`'s triangle_deviation:
+    (m,) float32 mm, an unchanged triangle's value carried over from `before`, a changed
+    one's the max of its fresh samples, NaN where its face has no surface; None where
+    `before` carries none).
 
     Each corner of a triangle of face f is matched to a vertex face f had before within
     the coincidence distance (welding at that distance moves nothing a measurement could
@@ -399,7 +403,7 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
 
     m = len(after.triangles)
     if m == 0 or len(before.positions) == 0:
-        return 0.0, 0
+        return 0.0, 0, None if before.triangle_deviation is None else np.full(m, np.nan, dtype=np.float32)
     eps = coincidence_eps(before.positions)
     k = min(8, len(before.positions))
     _, near = cKDTree(before.positions).query(after.positions, k=k, distance_upper_bound=eps)
@@ -422,11 +426,16 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
     changed = ~(known & had)
     worst = 0.0
     p = after.positions
+    per_triangle = None
+    if before.triangle_deviation is not None:
+        per_triangle = np.full(m, np.nan, dtype=np.float32)
+        per_triangle[~changed] = before.triangle_deviation[order[pos[~changed]]]
     for f in np.unique(after.triangle_face[changed]).tolist():
         mine = np.flatnonzero(before.vertex_face == f)
         if len(mine) == 0:
             continue
-        t = after.triangles[changed & (after.triangle_face == f)]
+        sel = np.flatnonzero(changed & (after.triangle_face == f))
+        t = after.triangles[sel]
         pts = np.concatenate([p[t].mean(axis=1), 0.5 * (p[t[:, [0, 1, 2]]] + p[t[:, [1, 2, 0]]]).reshape(-1, 3)])
         # The guess is the nearest vertex's own (u, v): averaging corners' (u, v) would
         # land on the far side of a periodic surface where a triangle touches its seam.
@@ -435,7 +444,10 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int]:
         d = distances(faces[f], pts, uvs)
         if d is not None and len(d):
             worst = max(worst, float(d.max()))
-    return worst, int(changed.sum())
+            if per_triangle is not None:
+                # pts: the centroids, then three edge midpoints per triangle.
+                per_triangle[sel] = np.maximum(d[:len(t)], d[len(t):].reshape(len(t), 3).max(axis=1))
+    return worst, int(changed.sum()), per_triangle
 
 
 def measure(face, fm: _FaceMesh, old: _FaceMesh | None = None, kept: np.ndarray | None = None) -> bool:
@@ -750,7 +762,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     over_mask = errs > targets
     if status == "met" and np.any(errs > tol):
         status = "model_tolerance"
-    part = _assemble(proto, meshes)
+    part = _assemble(proto, meshes, measured)
     devs = [m.deviations for i, m in enumerate(meshes) if m is not None and measured[i]]
     alld = np.concatenate(devs) if devs else np.zeros(0)
     message = ""
@@ -897,8 +909,21 @@ def _remesh(faces, over: set[int], adjacency, deflection, angle, algo) -> set[in
     return redo
 
 
-def _assemble(proto: CadPrototype, meshes: list[_FaceMesh | None]) -> Part:
-    pos, nor, uv, vf, tri, tf = [], [], [], [], [], []
+def _triangle_errors(fm: _FaceMesh, measured: bool) -> np.ndarray:
+    """(t,) float32 mm: per triangle of one face, the largest of its centroid sample and
+    its three edges' midpoint samples; NaN for a face not measured. Every sample belongs
+    to a triangle, so the maximum over the triangles is the face's measured maximum."""
+    if not measured:
+        return np.full(len(fm.tris), np.nan, dtype=np.float32)
+    _, tri_edge = unique_edges(fm.tris)
+    assert len(fm.cent_err) == len(fm.tris) and len(fm.edge_err) == len(fm.edges), "stale samples"
+    return np.maximum(fm.cent_err, fm.edge_err[tri_edge].max(axis=1)).astype(np.float32)
+
+
+def _assemble(proto: CadPrototype, meshes: list[_FaceMesh | None], measured=None) -> Part:
+    """The part of the faces' meshes, in face order. `measured` ((n_faces,) bool, which
+    faces `measure` sampled) gives the part its `triangle_deviation`; None leaves it None."""
+    pos, nor, uv, vf, tri, tf, dev = [], [], [], [], [], [], []
     offset = 0
     for i, m in enumerate(meshes):
         if m is None:
@@ -909,6 +934,8 @@ def _assemble(proto: CadPrototype, meshes: list[_FaceMesh | None]) -> Part:
         vf.append(np.full(len(m.positions), i, dtype=np.int32))
         tri.append(m.tris + offset)
         tf.append(np.full(len(m.tris), i, dtype=np.int32))
+        if measured is not None:
+            dev.append(_triangle_errors(m, bool(measured[i])))
         offset += len(m.positions)
     if not pos:
         raise TessellationError(f"part '{proto.name}': no face could be meshed")
@@ -922,4 +949,5 @@ def _assemble(proto: CadPrototype, meshes: list[_FaceMesh | None]) -> Part:
         triangle_face=np.concatenate(tf),
         face_colors=proto.face_colors.copy(),
         color=None if proto.color is None else np.asarray(proto.color, dtype=np.float32),
+        triangle_deviation=np.concatenate(dev) if measured is not None else None,
     )

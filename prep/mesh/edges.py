@@ -3,7 +3,7 @@
 In:  positions (n, 3) float64 mm and triangles (m, 3) int64.
 Out: a vertex label per position (vertices within a distance share one, `merge_coincident`),
      the part's coincidence distance (`coincidence_eps`), and the open and non-manifold
-     edges after merging (`edge_stats`).
+     edges after merging (`edge_stats`: counts; `edge_segments`: where they are).
 Units: mm.
 
 Coincidence is found with a k-d tree (scipy's cKDTree), not by rounding to a grid: two
@@ -91,3 +91,27 @@ def label_stats(positions: np.ndarray, triangles: np.ndarray, labels: np.ndarray
     b = tri[:, [1, 2, 0]].reshape(-1)[e]
     length = float(np.linalg.norm(positions[a] - positions[b], axis=1).sum())
     return EdgeStats(int(open_.sum()), length, int((counts > 2).sum()))
+
+
+def edge_segments(positions: np.ndarray, triangles: np.ndarray,
+                  tol_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """Where the open and the non-manifold edges are, after merging vertices within tol_mm:
+    (open (k, 2) int64, non_manifold (j, 2) int64), each row the two vertices (indices into
+    positions) of one edge's first half-edge in triangle order, rows in edge-key order.
+    Triangles that collapse under the merge are ignored, so k and j are `edge_stats`'s
+    counts for the same tol_mm."""
+    none = np.zeros((0, 2), dtype=np.int64)
+    if len(triangles) == 0:
+        return none, none.copy()
+    labels = merge_coincident(positions, tol_mm)
+    t = labels[triangles]
+    tri = np.asarray(triangles, dtype=np.int64)[(t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])]
+    if len(tri) == 0:
+        return none, none.copy()
+    key, _ = edge_keys(labels, tri)
+    _, first, counts = np.unique(key, return_index=True, return_counts=True)
+    a = tri.reshape(-1)
+    b = tri[:, [1, 2, 0]].reshape(-1)
+    open_, non_manifold = first[counts == 1], first[counts > 2]
+    return (np.column_stack([a[open_], b[open_]]).astype(np.int64),
+            np.column_stack([a[non_manifold], b[non_manifold]]).astype(np.int64))

@@ -93,7 +93,8 @@ def simplify(part: Part, ratio: float, group: np.ndarray | None = None) -> Part:
         out_faces.append(np.full(len(kept), part.triangle_face[sel[0]], dtype=np.int32))
     triangles = np.concatenate(out_tris) if out_tris else tris[:0]
     faces = np.concatenate(out_faces) if out_faces else np.asarray(part.triangle_face)[:0]
-    return dataclasses.replace(part, triangles=triangles, triangle_face=faces)
+    # The full mesh's per-triangle deviation does not describe the level's triangles.
+    return dataclasses.replace(part, triangles=triangles, triangle_face=faces, triangle_deviation=None)
 
 
 def _meshlab(p: Part):

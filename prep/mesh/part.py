@@ -41,6 +41,10 @@ class Part:
             or -1 the bitangent's sign (`prep.mesh.tangents`), or None where none is needed.
         face_material: (n_faces,) int32 index of each face's material in `Scene.materials`,
             or None: then every face gets a plain material in its CAD colour.
+        triangle_deviation: (m,) float32, mm, per triangle the largest measured distance
+            from its face's exact surface over its centroid and edge-midpoint samples; NaN
+            where its face has no exact surface; None where nothing was measured. A stage
+            that changes the triangles must measure again or drop it.
     """
 
     name: str
@@ -55,6 +59,7 @@ class Part:
     texcoord: np.ndarray | None = None
     tangent: np.ndarray | None = None
     face_material: np.ndarray | None = None
+    triangle_deviation: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.positions)
@@ -68,8 +73,11 @@ class Part:
         assert self.texcoord is None or self.texcoord.shape == (n, 2), self.texcoord.shape
         assert self.tangent is None or self.tangent.shape == (n, 4), self.tangent.shape
         assert self.face_material is None or self.face_material.shape == (len(self.face_colors),)
+        assert self.triangle_deviation is None or self.triangle_deviation.shape == (len(self.triangles),), \
+            "triangle_deviation does not match the triangles (a stage changed them and kept it)"
         for arr in (self.positions, self.normals, self.surface_uv, self.vertex_face, self.triangles,
-                    self.triangle_face, self.face_colors, self.texcoord, self.tangent, self.face_material):
+                    self.triangle_face, self.face_colors, self.texcoord, self.tangent, self.face_material,
+                    self.triangle_deviation):
             if arr is not None:
                 arr.flags.writeable = False  # frozen means the arrays too
 
@@ -135,6 +143,8 @@ class Scene:
             screen coverage), ...) (`prep.mesh.lod`), or () for none.
         up_axis: which axis of the data is up: "z" (CAD's convention) makes the glTF writer
             turn the roots -90 degrees about X, since glTF's up is +Y; "y" writes as is.
+        deviation_attribute: whether the glTF writer gives the full-resolution primitives a
+            _DEVIATION vertex attribute (mm) from each part's `triangle_deviation`.
     """
 
     source: str
@@ -149,3 +159,4 @@ class Scene:
     up_axis: str = "y"
     part_lods: tuple = ()
     double_sided: tuple = ()
+    deviation_attribute: bool = False

@@ -336,6 +336,9 @@ class MeshRecord(Record):
         materials: the presets its faces got, sorted.
         lods: its coarser levels, finest first.
         instances: how many times the assembly places it.
+        worst_deviation_at_mm: [x, y, z], the centroid of its worst measured triangle, mm,
+            in the part's frame (before the glTF's Y-up turn and metres); null where no
+            triangle was measured.
     """
 
     name: str
@@ -360,12 +363,15 @@ class MeshRecord(Record):
     materials: tuple[str, ...]
     lods: tuple[LodLevel, ...] = ()
     instances: int = 1
+    worst_deviation_at_mm: tuple[float, ...] | None = None
 
     @classmethod
     def of(cls, *, name: str, triangles: int, mesh, healing: HealingRecord, uv: UVRecord,
-           materials: tuple[str, ...], lods: tuple[LodLevel, ...] = (), instances: int = 1) -> MeshRecord:
+           materials: tuple[str, ...], lods: tuple[LodLevel, ...] = (), instances: int = 1,
+           worst_deviation_at_mm: tuple[float, ...] | None = None) -> MeshRecord:
         """The record from the tessellation stage's `prep.kernel.tessellate.MeshReport`
-        (`mesh`) and the healing and uv records of the same prototype."""
+        (`mesh`) and the healing and uv records of the same prototype; `worst_deviation_at_mm`
+        from `prep.report.inspect.worst_centroid_mm`."""
         return cls(
             name=name, triangles=triangles,
             max_deviation_mm=max(mesh.max_deviation_mm, healing.changed_max_deviation_mm),
@@ -375,7 +381,8 @@ class MeshRecord(Record):
             faces_over=mesh.faces_over, faces_unmeasured=mesh.faces_unmeasured,
             faces_area_mismatch=mesh.faces_area_mismatch, estimated_triangles=mesh.estimated_triangles,
             rounds=mesh.rounds, open_edges=healing.open_edges_after, message=mesh.message,
-            healing=healing, uv=uv, materials=tuple(materials), lods=tuple(lods), instances=instances)
+            healing=healing, uv=uv, materials=tuple(materials), lods=tuple(lods), instances=instances,
+            worst_deviation_at_mm=worst_deviation_at_mm)
 
 
 # --------------------------------------------------------------------------- file records
@@ -393,6 +400,7 @@ class ByteCounts(Record):
         images: embedded PNG textures, bytes.
         json: the (padded) JSON chunk or .gltf file, bytes.
         total: the file's size, bytes (.gltf and .bin together).
+        _DEVIATION: the _DEVIATION vertex attribute, bytes (only where it is written).
     """
 
     POSITION: int
@@ -403,6 +411,7 @@ class ByteCounts(Record):
     images: int
     json: int
     total: int
+    _DEVIATION: int | None = field(default=None, metadata={OMIT_NONE: True})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -501,6 +510,8 @@ class FileReport(Record):
         seconds: wall time of the whole file, s (until written: without writing).
         cached: this entry is the last run's (input, settings, prep and output unchanged).
         preview_error: why the preview failed (only present then).
+        partial: what the file lost on its way into OCCT, converted anyway because
+            allow_partial is on (only present then).
     """
 
     source: str
@@ -537,12 +548,14 @@ class FileReport(Record):
     seconds: float
     cached: bool = False
     preview_error: str | None = field(default=None, metadata={OMIT_NONE: True})
+    partial: PartialRecord | None = field(default=None, metadata={OMIT_NONE: True})
 
     @classmethod
     def of(cls, *, source: str, material: str | None, format: str, unit: str,
            meshes: tuple[MeshRecord, ...], file_edge_tolerance_mm: float, materials: list[str],
-           seconds_by_stage: StageSeconds, seconds: float) -> FileReport:
-        """A file's record from its prototypes' records (not yet written)."""
+           seconds_by_stage: StageSeconds, seconds: float, partial: dict | None = None) -> FileReport:
+        """A file's record from its prototypes' records (not yet written); `partial` is the
+        read's `prep.kernel.read.TransferCheck.as_dict()` where the file lost entities."""
         heal = [m.healing for m in meshes]
 
         def total(key):
@@ -572,7 +585,7 @@ class FileReport(Record):
             xatlas_seconds=float(sum(m.uv.xatlas_seconds for m in meshes)),
             uv_fallbacks=int(sum(m.uv.fallback for m in meshes)),
             materials=tuple(materials), seconds_by_stage=seconds_by_stage, meshes=tuple(meshes),
-            seconds=seconds)
+            seconds=seconds, partial=PartialRecord.of(partial))
 
     def written(self, output: str, sizes: dict, seconds: float) -> FileReport:
         """This record once written to `output`: its byte counts (`prep.gltf.write`'s
@@ -580,6 +593,44 @@ class FileReport(Record):
         return dataclasses.replace(self, output=output, bytes=ByteCounts(**sizes),
                                    seconds_by_stage=dataclasses.replace(self.seconds_by_stage, write=seconds),
                                    seconds=self.seconds + seconds)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PartialRecord(Record):
+    """What a file lost on its way into OCCT (`prep.kernel.read.TransferCheck`): a file
+    that lost anything is "partial", and fails unless allow_partial is on.
+
+    Attributes:
+        entities: entities in the file as OCCT parsed it.
+        lost: the sum of the losses below.
+        unreadable: entities dropped for a syntax error.
+        unknown_types: (IGES) entities of a standard type number OCCT does not know.
+        unresolved_references: references to entities the file does not hold, or that
+            geometry or topology makes to an entity of a type it cannot take.
+        transfer_failures: entities the translator gave up on.
+        faces_declared: face entities in the file, or null before the transfer.
+        faces_transferred: distinct faces transferred, or null before the transfer.
+        faces_lost: faces declared and not transferred.
+        faces_without_geometry: transferred faces with neither a surface nor a triangulation.
+        messages: OCCT's first messages about the losses, one line each.
+    """
+
+    entities: int
+    lost: int
+    unreadable: int
+    unknown_types: int
+    unresolved_references: int
+    transfer_failures: int
+    faces_declared: int | None
+    faces_transferred: int | None
+    faces_lost: int
+    faces_without_geometry: int
+    messages: tuple[str, ...]
+
+    @classmethod
+    def of(cls, check: dict | None) -> PartialRecord | None:
+        """The record of a `TransferCheck.as_dict()`, or None for None."""
+        return None if check is None else cls.from_dict(check)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -597,6 +648,8 @@ class FailedFile(Record):
         preview: null.
         seconds: wall time until it failed, s.
         cached: false (a failed file is tried again next run).
+        partial: what the file lost on its way into OCCT, where that is why it failed
+            (allow_partial off; only present then).
     """
 
     source: str
@@ -608,6 +661,7 @@ class FailedFile(Record):
     preview: None = None
     seconds: float
     cached: bool = False
+    partial: PartialRecord | None = field(default=None, metadata={OMIT_NONE: True})
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -632,10 +686,33 @@ class WorkerFailure(Record):
     cached: bool = False
 
 
-PartEntry = Union[FileReport, FailedFile, WorkerFailure]
+@dataclass(frozen=True, kw_only=True)
+class SkippedPath(Record):
+    """A path that an input directory's search met and could not take (status
+    "skipped"): a folder that cannot be listed, a dangling link, an entry that is not a
+    regular file (`prep.kernel.formats.find_cad_files`). Nothing was converted from it.
+
+    Attributes:
+        source: the path.
+        output: null.
+        status: "skipped".
+        error: one line naming the path and why it was skipped.
+        seconds: null.
+        cached: false.
+    """
+
+    source: str
+    output: None = None
+    status: Literal["skipped"] = "skipped"
+    error: str
+    seconds: None = None
+    cached: bool = False
 
 
-def entry_from_dict(data: dict) -> FileReport | FailedFile | WorkerFailure:
+PartEntry = Union[FileReport, FailedFile, WorkerFailure, SkippedPath]
+
+
+def entry_from_dict(data: dict) -> FileReport | FailedFile | WorkerFailure | SkippedPath:
     """The record of one "parts" entry (from a worker, the cache or report.json)."""
     return _read(PartEntry, data, "parts entry")
 
@@ -645,9 +722,10 @@ class Totals(Record):
     """The run in numbers.
 
     Attributes:
-        files: input files.
+        files: input files (and skipped paths).
         ok: files converted (or unchanged since the last run).
-        failed: files that failed.
+        failed: files that failed, and skipped paths.
+        skipped: paths skipped (counted in failed too): nothing could be read there.
         cached: files unchanged since the last run, not converted again.
         triangles: triangles written over all files, each prototype once.
         xatlas_seconds: time xatlas took over all files, s.
@@ -658,6 +736,7 @@ class Totals(Record):
     files: int
     ok: int
     failed: int
+    skipped: int
     cached: int
     triangles: int
     xatlas_seconds: float
@@ -667,7 +746,8 @@ class Totals(Record):
     @classmethod
     def of(cls, parts, seconds: float) -> Totals:
         return cls(files=len(parts), ok=sum(p.status == "ok" for p in parts),
-                   failed=sum(p.status != "ok" for p in parts), cached=sum(bool(p.cached) for p in parts),
+                   failed=sum(p.status != "ok" for p in parts), skipped=sum(p.status == "skipped" for p in parts),
+                   cached=sum(bool(p.cached) for p in parts),
                    triangles=int(sum(getattr(p, "triangles", 0) or 0 for p in parts)),
                    xatlas_seconds=float(sum(getattr(p, "xatlas_seconds", 0.0) or 0.0 for p in parts)),
                    uv_fallbacks=int(sum(getattr(p, "uv_fallbacks", 0) or 0 for p in parts)),
@@ -683,13 +763,16 @@ class Report(Record):
         settings: the settings in effect, flat by key as YAML and the command line name
             them (`prep.config.settings.Settings.as_dict`; units as the settings say).
         totals: the run in numbers.
-        parts: one entry per input file, in input order.
+        parts: one entry per input file, in input order, then one per skipped path.
+        write_errors: files beside the outputs that could not be written (a cache record,
+            report.html), one line each; only present when there are any (exit code 3).
     """
 
     prep_version: str
     settings: dict[str, Any]
     totals: Totals
     parts: tuple[PartEntry, ...]
+    write_errors: tuple[str, ...] | None = field(default=None, metadata={OMIT_NONE: True})
 
 
 # --------------------------------------------------------------------------- conversion
