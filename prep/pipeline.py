@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import time
 import traceback
@@ -164,13 +165,11 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
     t_sew = time.perf_counter() - t_s
     # Every part's triangle budget before meshing any: a file whose last part is over its
     # budget fails at once, not after the others are meshed (seen: 235 s at 1e-4 mm).
-    from prep.kernel.tessellate import _check_budget, _growth
+    from prep.kernel.tessellate import estimate_triangles
 
-    for s, ps in zip(sewn, read.part_settings):
-        ms = ps.mesh_settings(s.diagonal_mm)
-        _check_budget(s.proto, float(ms.chord_tolerance_mm), s.diagonal_mm,
-                      np.array([_growth(f) for f in s.proto.faces]), ms)
-    meshed = [mesh_and_heal(s, ps, face_presets(s.proto, read.names[k], ps))
+    estimates = [estimate_triangles(s.proto, ps.mesh_settings(s.diagonal_mm), s.diagonal_mm)
+                 for s, ps in zip(sewn, read.part_settings)]
+    meshed = [mesh_and_heal(s, ps, face_presets(s.proto, read.names[k], ps), estimates[k])
               for k, (s, ps) in enumerate(zip(sewn, read.part_settings))]
     # A part with no triangles is never a conversion (seen: a vertex at 1e30 left one so).
     empty = [m.name for m in meshed if not m.part.n_triangles]
@@ -186,10 +185,10 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
 def read_model(source, settings) -> ReadModel:
     """Read the CAD file (`prep.kernel.read.read_cad`) and resolve each prototype's names,
     settings and instance count. Raises `CadReadError` for a file that is not usable CAD."""
-    from prep.kernel.read import partial_allowed, read_cad
+    from prep.kernel.read import read_cad
 
     t0 = time.perf_counter()
-    model = read_cad(source, codepage=settings.output.name_codepage, allow_partial=partial_allowed(settings))
+    model = read_cad(source, codepage=settings.output.name_codepage, allow_partial=settings.jobs.allow_partial)
     seconds = time.perf_counter() - t0
     instances = np.bincount([n.part for n in model.nodes if n.part is not None],
                             minlength=len(model.prototypes))
@@ -312,6 +311,11 @@ def lod_levels(part, ratios) -> tuple[tuple, tuple]:
     return tuple(level for level, _ in levels), tuple(LodLevel.of(info) for _, info in levels)
 
 
+# 1000 km: no CAD part is larger, and float64 millimetres keep 1e-7 mm resolution up to
+# about this size; beyond it a coordinate is corrupt (seen: a vertex at 1e300).
+MAX_PART_SIZE_MM = 1e9
+
+
 def sew_prototype(proto, part_settings, file_tolerance_mm: float) -> SewnPrototype:
     """Sew one prototype's faces (when its settings ask for it); the result holds the
     prototype to mesh and the sewing stage's `SewResult`."""
@@ -319,6 +323,11 @@ def sew_prototype(proto, part_settings, file_tolerance_mm: float) -> SewnPrototy
     from prep.kernel.tessellate import shape_diagonal
 
     diag = shape_diagonal(proto.shape)
+    if not math.isfinite(diag) or diag > MAX_PART_SIZE_MM:
+        from prep.errors import TessellationError
+
+        raise TessellationError(f"part '{proto.name}' is {diag:.3g} mm across, over {MAX_PART_SIZE_MM:g} mm: "
+                                "a coordinate is out of range (a corrupt point or a wrong unit?)")
     tol = part_settings.healing.sewing_tolerance_mm
     if tol is None:
         tol = default_sewing_tolerance(diag, file_tolerance_mm)
@@ -357,22 +366,24 @@ def face_presets(proto, names: tuple[str, ...], part_settings) -> list:
     return part_settings.presets_of(names, rgb, list(layers))
 
 
-def mesh_and_heal(sewn: SewnPrototype, part_settings, presets: list) -> MeshedPrototype:
+def mesh_and_heal(sewn: SewnPrototype, part_settings, presets: list,
+                  estimate: int | None = None) -> MeshedPrototype:
     """Mesh, measure and heal one (sewn) prototype, then make its surface data; `presets`
-    per face decide its UVs and tangents (`mesh_part`, `heal_part`, `surface_data`)."""
-    part, mesh = mesh_part(sewn, part_settings)
+    per face decide its UVs and tangents (`mesh_part`, `heal_part`, `surface_data`);
+    `estimate`: its triangle estimate, when the caller checked the budget already."""
+    part, mesh = mesh_part(sewn, part_settings, estimate)
     part, healing = heal_part(part, sewn, part_settings, mesh)
     part, uv = surface_data(part, sewn.proto, part_settings, presets)
     return MeshedPrototype(name=sewn.proto.name, part=part, presets=tuple(presets), mesh=mesh,
                            healing=healing, uv=uv)
 
 
-def mesh_part(sewn: SewnPrototype, part_settings):
+def mesh_part(sewn: SewnPrototype, part_settings, estimate: int | None = None):
     """Tessellate and measure one (sewn) prototype: (Part, `prep.kernel.tessellate.MeshReport`)."""
     from prep.kernel.tessellate import mesh_prototype
 
     diag = sewn.diagonal_mm  # sewing moves edges by at most the tolerance
-    return mesh_prototype(sewn.proto, part_settings.mesh_settings(diag), diagonal_mm=diag)
+    return mesh_prototype(sewn.proto, part_settings.mesh_settings(diag), diagonal_mm=diag, estimate=estimate)
 
 
 def heal_part(part, sewn: SewnPrototype, part_settings, mesh):

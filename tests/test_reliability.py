@@ -421,17 +421,19 @@ def test_a_240_character_name_converts(tmp_path):
 
 
 def test_a_killed_gzip_read_leaves_no_copy(tmp_path):
-    # 800,000 unused points: reading takes seconds, so the part timeout strikes mid-read.
+    # 1,600,000 unused points: reading takes about 10 s (5.3 s for half as many on a quiet
+    # 2-core machine), so the part timeout strikes mid-read; 5 s leaves a worker that starts
+    # slowly (spawn and imports, seconds under load) the time to unpack first.
     text = PANEL.read_text(encoding="latin-1")
     end = text.rindex("ENDSEC;")
-    extra = "".join(f"#{100000 + i} = CARTESIAN_POINT('',({i}.,1.,2.));\n" for i in range(800_000))
+    extra = "".join(f"#{100000 + i} = CARTESIAN_POINT('',({i}.,1.,2.));\n" for i in range(1_600_000))
     src = tmp_path / "slow.step.gz"
     src.write_bytes(gzip.compress((text[:end] + extra + text[end:]).encode("latin-1"), compresslevel=1))
     temp = tmp_path / "tmp"
     temp.mkdir()
     stale = temp / "prep-gz-999999999-old"  # a copy left by a process long gone
     stale.mkdir()
-    proc = _start(["batch", str(src), "-o", str(tmp_path / "out"), "-q", "--part-timeout", "2"], tmp_path,
+    proc = _start(["batch", str(src), "-o", str(tmp_path / "out"), "-q", "--part-timeout", "5"], tmp_path,
                   env=_env(TMPDIR=str(temp)))
     seen = _wait_for(lambda: [p for p in temp.iterdir() if p.name.startswith("prep-gz-") and p != stale], 30, 0.02)
     proc.communicate(timeout=120)

@@ -101,7 +101,9 @@ def test_kill_9_and_restart_gives_the_clean_result(tmp_path):
             done = list(out.glob("*.glb")) if out.exists() else []
             for glb in done:  # whatever is visible is complete
                 assert glb.read_bytes() == (clean / glb.name).read_bytes(), glb.name
-            if done:
+            # A file is finished once its cache record is written (after its outputs):
+            # kill then, so that the restart has something finished to keep.
+            if done and list((out / ".prep-cache").glob("*.json")):
                 break
             time.sleep(0.05)
         assert proc.poll() is None, "the batch finished before it could be killed"

@@ -108,7 +108,8 @@ def sub_part(part: Part, tris, extra=None, extra_tris=None) -> Part:
     used, inv = np.unique(part.triangles[t], return_inverse=True)
     fields = dict(positions=part.positions[used], normals=part.normals[used],
                   surface_uv=part.surface_uv[used], vertex_face=part.vertex_face[used],
-                  triangles=inv.reshape(-1, 3).astype(np.int64), triangle_face=part.triangle_face[t])
+                  triangles=inv.reshape(-1, 3).astype(np.int64), triangle_face=part.triangle_face[t],
+                  triangle_deviation=None)  # a made-up mesh: nothing of it was measured
     if extra is not None:
         k = len(extra[0])
         fields["positions"] = np.concatenate([fields["positions"], extra[0]])
@@ -351,7 +352,8 @@ def test_empty_part(box, mode):
     proto, part = box
     empty = dataclasses.replace(part, positions=np.zeros((0, 3)), normals=np.zeros((0, 3), np.float32),
                                 surface_uv=np.zeros((0, 2)), vertex_face=np.zeros(0, np.int32),
-                                triangles=np.zeros((0, 3), np.int64), triangle_face=np.zeros(0, np.int32))
+                                triangles=np.zeros((0, 3), np.int64), triangle_face=np.zeros(0, np.int32),
+                                triangle_deviation=None)
     out, rep = texcoords(empty, FaceSurfaces(proto.faces), UVSettings(mode=mode))
     assert out.texcoord.shape == (0, 2) and len(out.positions) == 0
     assert rep.vertices_before == rep.vertices_after == 0 and not rep.fallback and rep.charts == 0

@@ -48,6 +48,10 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
     # Its own process group, so that killing the worker also kills the sewing child it
     # may have forked (prep.kernel.sew.sew's time bound), which would otherwise run on.
     os.setpgrp()
+    # OCCT's STEP parser prints its errors ("*** ERR StepReaderData ...") with printf, past
+    # its message system: from a worker they would land in the batch's stdout, among the
+    # summary table's lines. A worker has nothing to say on stdout, so it goes to stderr.
+    os.dup2(2, 1)
     deadline = None
     if batch_pid is not None:
         if die_with_batch:

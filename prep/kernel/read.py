@@ -186,12 +186,6 @@ class TransferCheck:
                 "faces_without_geometry": self.faces_without_geometry, "messages": list(self.messages)}
 
 
-def partial_allowed(settings) -> bool:
-    """Whether `settings` let a file that lost entities convert (`jobs.allow_partial`,
-    default false); the one place that reads the switch."""
-    return bool(getattr(getattr(settings, "jobs", None), "allow_partial", False))
-
-
 def _one_line(text: str) -> str:
     text = " ".join(str(text).split())
     return text if len(text) <= MAX_MESSAGE_CHARS else text[:MAX_MESSAGE_CHARS - 3] + "..."

@@ -630,7 +630,7 @@ def _box_diagonal(shape, use_triangulation: bool) -> float:
     if box.IsVoid():
         return 0.0
     x0, y0, z0, x1, y1, z1 = box.Get()
-    return float(math.sqrt((x1 - x0) ** 2 + (y1 - y0) ** 2 + (z1 - z0) ** 2))
+    return float(math.hypot(x1 - x0, y1 - y0, z1 - z0))  # hypot: no overflow at 1e300
 
 
 def shape_diagonal(shape) -> float:
@@ -656,12 +656,23 @@ def shape_diagonal(shape) -> float:
     return diag
 
 
+def estimate_triangles(proto: CadPrototype, settings: MeshSettings, diagonal_mm: float) -> int:
+    """The triangle count a prototype will need at `settings`' chord tolerance, predicted
+    from a coarse pass (0 where the tolerance is coarse enough not to need one). Raises
+    TessellationError, with the tolerance that would fit, when it is over max_triangles:
+    a caller meshing several parts checks them all first (`prep.pipeline`), so a file whose
+    last part cannot be met fails at once rather than after the others are meshed."""
+    growth = np.array([_growth(f) for f in proto.faces])
+    return _check_budget(proto, float(settings.chord_tolerance_mm), diagonal_mm, growth, settings)
+
+
 def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
-                   diagonal_mm: float | None = None) -> tuple[Part, MeshReport]:
+                   diagonal_mm: float | None = None, estimate: int | None = None) -> tuple[Part, MeshReport]:
     """Mesh one prototype to the chord tolerance, measuring and (in guarantee mode)
     refining per face. `diagonal_mm` is `shape_diagonal(proto.shape)` when the caller
-    has it already. Raises TessellationError when the predicted triangle count exceeds
-    the budget or OCCT fails outright."""
+    has it already, `estimate` what `estimate_triangles` returned for these settings (its
+    coarse pass is then not run again). Raises TessellationError when the predicted
+    triangle count exceeds the budget or OCCT fails outright."""
     t_start = time.perf_counter()
     tol = float(settings.chord_tolerance_mm)
     angle = math.radians(settings.angle_deg)
@@ -674,7 +685,8 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     growth = np.array([_growth(f) for f in faces])
     if diagonal_mm is None:
         diagonal_mm = shape_diagonal(proto.shape)
-    estimate = _check_budget(proto, tol, diagonal_mm, growth, settings)
+    if estimate is None:
+        estimate = _check_budget(proto, tol, diagonal_mm, growth, settings)
 
     deflection = np.full(n_faces, tol)
     _mesh(proto.shape, faces, tol, angle, settings.algo)

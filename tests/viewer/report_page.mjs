@@ -27,55 +27,19 @@
 //      exit 0 when every step ran, 1 when one failed (the rest are skipped), 2 on a bad
 //      setup, 3 on timeout. Pixels are judged by the Python test, not here.
 
-import { createRequire } from 'node:module';
-import { readFileSync, existsSync, accessSync, constants, mkdirSync } from 'node:fs';
+import { readFileSync, existsSync, mkdirSync } from 'node:fs';
 import path from 'node:path';
-import { fileURLToPath, pathToFileURL } from 'node:url';
+import { pathToFileURL } from 'node:url';
 
-const HERE = path.dirname(fileURLToPath(import.meta.url));
-const REPO = path.resolve(HERE, '..', '..');
-// As tests/viewer/three_render.mjs (shared/NOTES.md): WebGL2 through ANGLE on SwiftShader,
-// nothing phoning home. Playwright gives each launch a fresh temporary profile.
-const CHROMIUM_ARGS = [
-  '--no-sandbox', '--use-angle=swiftshader', '--enable-unsafe-swiftshader',
-  '--disable-background-networking', '--disable-component-update', '--disable-sync', '--no-first-run',
-  // Pages from file:// may read other file:// pages only with this off; the report must not
-  // need it, so it stays at Chromium's default (no --allow-file-access-from-files).
-];
+import { CHROMIUM_ARGS, COMMON_DEFAULTS, COMMON_FLAGS, loadChromium, parseFlags, startRun } from './harness.mjs';
 
-const out = { ok: false, steps: [], console: [], page_errors: [], requests: [], blocked: [] };
-const started = Date.now();
-let browser = null;
-let finished = false;
-
-function finish(code, fields = {}) {
-  if (finished) return;
-  finished = true;
-  Object.assign(out, fields, { seconds: (Date.now() - started) / 1000 });
-  process.stdout.write(JSON.stringify(out) + '\n');
-  process.exitCode = code;
-}
+const run = startRun({ ok: false, steps: [], console: [], page_errors: [], requests: [], blocked: [] });
+const { out, finish } = run;
 
 function parseArgs(argv) {
-  const o = { html: null, steps: null, out: null, width: 1400, height: 1000, timeout: 60,
-              tools: path.join(REPO, '.tools'), chromium: '/usr/bin/chromium' };
-  for (let i = 0; i < argv.length; i++) {
-    const a = argv[i];
-    const value = () => {
-      if (i + 1 >= argv.length) throw new Error(`${a} needs a value`);
-      return argv[++i];
-    };
-    if (a === '--steps') o.steps = value();
-    else if (a === '--out') o.out = value();
-    else if (a === '--width') o.width = Number(value());
-    else if (a === '--height') o.height = Number(value());
-    else if (a === '--timeout') o.timeout = Number(value());
-    else if (a === '--tools') o.tools = value();
-    else if (a === '--chromium') o.chromium = value();
-    else if (a.startsWith('--')) throw new Error(`unknown option ${a}`);
-    else if (o.html === null) o.html = a;
-    else throw new Error(`unexpected argument ${a}`);
-  }
+  const o = parseFlags(argv, { ...COMMON_FLAGS, '--steps': ['steps', String], '--out': ['out', String],
+                               '--width': ['width', Number], '--height': ['height', Number] },
+                       { ...COMMON_DEFAULTS, html: null, steps: null, out: null, width: 1400, height: 1000 }, 'html');
   if (!o.html || !o.steps || !o.out) throw new Error('usage: report_page.mjs REPORT.html --steps STEPS.json --out DIR');
   if (!(o.width >= 200 && o.height >= 200)) throw new Error('bad --width/--height');
   return o;
@@ -125,33 +89,23 @@ async function main() {
   } catch (e) {
     return finish(2, { error: e.message });
   }
-  const timer = setTimeout(async () => {
-    finish(3, { error: `timed out after ${o.timeout} s` });
-    setTimeout(() => process.exit(3), 5000).unref();
-    try { if (browser) await browser.close(); } catch { /* already gone */ }
-    process.exit(3);
-  }, o.timeout * 1000);
-  timer.unref();
+  const timer = run.limit(o.timeout);
 
   const html = path.resolve(o.html);
   if (!existsSync(html)) return finish(2, { error: `no such page ${html}` });
-  try {
-    accessSync(o.chromium, constants.X_OK);
-  } catch {
-    return finish(2, { error: `chromium not found at ${o.chromium}; on Debian: apt-get install chromium` });
-  }
   let chromium;
   try {
-    ({ chromium } = createRequire(path.join(path.resolve(o.tools), 'package.json'))('playwright-core'));
+    chromium = loadChromium(o.tools, o.chromium);
   } catch (e) {
-    return finish(2, { error: `playwright-core not loadable from ${o.tools}: ${e.message}` });
+    return finish(2, { error: e.message });
   }
   const steps = JSON.parse(readFileSync(o.steps, 'utf8'));
   mkdirSync(o.out, { recursive: true });
 
   try {
-    browser = await chromium.launch({ executablePath: o.chromium, headless: true, args: CHROMIUM_ARGS,
-                                      timeout: Math.min(30000, o.timeout * 1000) });
+    const browser = run.browser = await chromium.launch({
+      executablePath: o.chromium, headless: true, args: CHROMIUM_ARGS, timeout: Math.min(30000, o.timeout * 1000),
+    });
     const context = await browser.newContext({ viewport: { width: o.width, height: o.height }, deviceScaleFactor: 1 });
     const page = await context.newPage();
     page.on('console', (m) => {
@@ -180,8 +134,8 @@ async function main() {
     return finish(1, { error: e.message.split('\n')[0] });
   } finally {
     clearTimeout(timer);
-    if (browser) {
-      try { await browser.close(); } catch { /* already gone */ }
+    if (run.browser) {
+      try { await run.browser.close(); } catch { /* already gone */ }
     }
   }
 }

@@ -25,27 +25,14 @@
 // No web server: every request to http://prep.test/ is answered by page.route from files
 // on disk (Chromium refuses ES-module imports from file:// pages).
 
-import { createRequire } from 'node:module';
-import { readFileSync, existsSync, writeFileSync, statSync, accessSync, constants } from 'node:fs';
+import { readFileSync, existsSync, writeFileSync, statSync } from 'node:fs';
 import path from 'node:path';
 import { fileURLToPath } from 'node:url';
 
-const HERE = path.dirname(fileURLToPath(import.meta.url));
-const REPO = path.resolve(HERE, '..', '..');
-const ORIGIN = 'http://prep.test';
+import { CHROMIUM_ARGS, COMMON_DEFAULTS, COMMON_FLAGS, loadChromium, parseFlags, startRun } from './harness.mjs';
 
-// Flags checked on these machines (shared/NOTES.md): WebGL2 through ANGLE on SwiftShader,
-// no GPU; the rest keep Chromium from phoning home or showing first-run UI. Playwright's
-// launch() gives each run a fresh temporary profile (user-data-dir) itself.
-const CHROMIUM_ARGS = [
-  '--no-sandbox',
-  '--use-angle=swiftshader',
-  '--enable-unsafe-swiftshader',
-  '--disable-background-networking',
-  '--disable-component-update',
-  '--disable-sync',
-  '--no-first-run',
-];
+const HERE = path.dirname(fileURLToPath(import.meta.url));
+const ORIGIN = 'http://prep.test';
 
 const MIME = {
   '.js': 'text/javascript', '.mjs': 'text/javascript', '.html': 'text/html',
@@ -53,37 +40,12 @@ const MIME = {
   '.png': 'image/png', '.jpg': 'image/jpeg', '.jpeg': 'image/jpeg', '.ktx2': 'image/ktx2',
 };
 
-const out = { ok: false, console: [], page_errors: [], failed_requests: [] };
-const started = Date.now();
-let browser = null;
-let finished = false;
-
-function finish(code, fields = {}) {
-  if (finished) return;
-  finished = true;
-  Object.assign(out, fields, { seconds: (Date.now() - started) / 1000 });
-  process.stdout.write(JSON.stringify(out) + '\n');
-  process.exitCode = code;
-}
+const run = startRun({ ok: false, console: [], page_errors: [], failed_requests: [] });
+const { out, finish } = run;
 
 function parseArgs(argv) {
-  const opts = { size: 256, png: null, timeout: 60, tools: path.join(REPO, '.tools'),
-                 chromium: '/usr/bin/chromium', model: null };
-  for (let i = 0; i < argv.length; i++) {
-    const a = argv[i];
-    const value = () => {
-      if (i + 1 >= argv.length) throw new Error(`${a} needs a value`);
-      return argv[++i];
-    };
-    if (a === '--size') opts.size = Number(value());
-    else if (a === '--png') opts.png = value();
-    else if (a === '--timeout') opts.timeout = Number(value());
-    else if (a === '--tools') opts.tools = value();
-    else if (a === '--chromium') opts.chromium = value();
-    else if (a.startsWith('--')) throw new Error(`unknown option ${a}`);
-    else if (opts.model === null) opts.model = a;
-    else throw new Error(`unexpected argument ${a}`);
-  }
+  const opts = parseFlags(argv, { ...COMMON_FLAGS, '--size': ['size', Number], '--png': ['png', String] },
+                          { ...COMMON_DEFAULTS, size: 256, png: null, model: null }, 'model');
   if (!opts.model) throw new Error('usage: three_render.mjs MODEL.glb [--size N] [--png OUT] [--timeout S]');
   if (!Number.isInteger(opts.size) || opts.size < 8 || opts.size > 4096) throw new Error(`bad --size ${opts.size}`);
   if (!(opts.timeout > 0)) throw new Error(`bad --timeout ${opts.timeout}`);
@@ -113,23 +75,10 @@ async function main() {
   } catch (e) {
     return finish(2, { error: e.message });
   }
-  const timer = setTimeout(async () => {
-    finish(3, { error: `timed out after ${opts.timeout} s` });
-    // Closing can hang on a wedged browser; exit regardless once it has had a moment.
-    setTimeout(() => process.exit(3), 5000).unref();
-    try { if (browser) await browser.close(); } catch { /* already gone */ }
-    process.exit(3);
-  }, opts.timeout * 1000);
-  timer.unref();
+  const timer = run.limit(opts.timeout);
 
   const model = path.resolve(opts.model);
   if (!existsSync(model) || !statSync(model).isFile()) return finish(2, { error: `model not found: ${model}` });
-  try {
-    accessSync(opts.chromium, constants.X_OK);
-  } catch {
-    return finish(2, { error: `chromium not found at ${opts.chromium}; on Debian: `
-                              + 'apt-get install chromium (make test does this)' });
-  }
   const tools = path.resolve(opts.tools);
   const threeDir = path.join(tools, 'node_modules', 'three');
   if (!existsSync(path.join(threeDir, 'package.json'))) {
@@ -137,11 +86,9 @@ async function main() {
   }
   let chromium;
   try {
-    // playwright-core lives under the tools prefix, not next to this script.
-    const req = createRequire(path.join(tools, 'package.json'));
-    ({ chromium } = req('playwright-core'));
+    chromium = loadChromium(tools, opts.chromium);
   } catch (e) {
-    return finish(2, { error: `playwright-core not loadable from ${tools}: ${e.message}; run make .tools/.installed` });
+    return finish(2, { error: e.message });
   }
   const threeVersion = JSON.parse(readFileSync(path.join(threeDir, 'package.json'), 'utf8')).version;
   out.three_version = threeVersion;
@@ -154,7 +101,7 @@ async function main() {
   };
 
   try {
-    browser = await chromium.launch({
+    const browser = run.browser = await chromium.launch({
       executablePath: opts.chromium, headless: true, args: CHROMIUM_ARGS,
       timeout: Math.min(30000, opts.timeout * 1000),
     });
@@ -188,7 +135,7 @@ async function main() {
       return route.fulfill({ status: 200, contentType: type, body: readFileSync(file) });
     });
 
-    const budget = () => Math.max(1000, opts.timeout * 1000 - (Date.now() - started));
+    const budget = () => Math.max(1000, opts.timeout * 1000 - run.elapsedMs());
     await page.goto(`${ORIGIN}/index.html`, { waitUntil: 'load', timeout: budget() });
     try {
       await page.waitForFunction(() => window.prepReady === true, null, { timeout: Math.min(20000, budget()) });
@@ -212,8 +159,8 @@ async function main() {
     return finish(1, { error: e.message.split('\n')[0] });
   } finally {
     clearTimeout(timer);
-    if (browser) {
-      try { await browser.close(); } catch { /* already gone */ }
+    if (run.browser) {
+      try { await run.browser.close(); } catch { /* already gone */ }
     }
   }
 }
