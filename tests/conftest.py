@@ -204,6 +204,27 @@ def batch_wheels(tmp_path_factory):
     return {"code": code, "out": out, "glb": glb, "report": report, "doc": doc}
 
 
+def processes() -> list[dict]:
+    """Every live process, from /proc (no psutil): {"pid", "name", "state", "ppid", "sid",
+    "cmdline" (bytes)}; a process that ends while it is read is left out. The fuzzing and
+    reliability tests look for workers and processes a batch left behind with it."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_bytes()
+            cmdline = (d / "cmdline").read_bytes()
+        except OSError:
+            continue
+        # The name stands in parentheses and may hold spaces or parentheses itself.
+        fields = stat[stat.rindex(b")") + 2:].split()
+        out.append({"pid": int(d.name), "name": stat[stat.index(b"(") + 1:stat.rindex(b")")].decode(errors="replace"),
+                    "state": fields[0].decode(), "ppid": int(fields[1]), "sid": int(fields[3]),
+                    "cmdline": cmdline})
+    return out
+
+
 _REPORTS_SEEN: dict[Path, int] = {}  # report.json path -> the mtime_ns last validated
 
 

@@ -30,8 +30,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-SAMPLES = REPO / "sample_cad"
+from conftest import REPO, SAMPLES, processes
 SEED = 20261217
 TOLERANCE = "1.0"  # mm: coarse, the cases are about reading, not meshing
 PART_TIMEOUT_S = 60.0
@@ -233,19 +232,8 @@ def random_cases(seed: int, count: int, start: int = 0) -> list[Case]:
 # --------------------------------------------------------------------------- running and checking
 
 def session_processes(sid: int) -> list[tuple[int, str]]:
-    """(pid, command name) of every live process in session `sid`, from /proc."""
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{d}/stat").read_bytes()
-        except OSError:
-            continue
-        fields = stat[stat.rindex(b")") + 2:].split()
-        if int(fields[3]) == sid and fields[0] != b"Z":
-            out.append((int(d), stat[stat.index(b"(") + 1:stat.rindex(b")")].decode(errors="replace")))
-    return out
+    """(pid, command name) of every live process in session `sid`."""
+    return [(p["pid"], p["name"]) for p in processes() if p["sid"] == sid and p["state"] != "Z"]
 
 
 def run_cases(cases: list[Case], folder: Path, *, jobs: int = 2, part_timeout_s: float = PART_TIMEOUT_S,

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import PANEL, PATCHES, REPO, WHEELS, read_report
+from conftest import PANEL, PATCHES, REPO, WHEELS, processes, read_report
 from test_fuzz import session_processes
 
 from prep.atomic import NAME_MAX, temp_name, write_set_atomically
@@ -61,18 +61,7 @@ def _one_error_line(stderr: str) -> str:
 
 def _workers(batch_pid: int) -> list[int]:
     """The conversion workers (spawned children) of a batch process."""
-    out = []
-    for d in os.listdir("/proc"):
-        if not d.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{d}/stat").read_bytes()
-            cmd = Path(f"/proc/{d}/cmdline").read_bytes()
-        except OSError:
-            continue
-        if int(stat[stat.rindex(b")") + 2:].split()[1]) == batch_pid and b"spawn_main" in cmd:
-            out.append(int(d))
-    return out
+    return [p["pid"] for p in processes() if p["ppid"] == batch_pid and b"spawn_main" in p["cmdline"]]
 
 
 def _wait_for(predicate, timeout: float, step: float = 0.1):
