@@ -51,7 +51,18 @@ export function startRun(out) {
         process.exit(3);
       }, seconds * 1000);
       timer.unref();
-      return timer;
+      run.timer = timer;
+    },
+    // The time limit off and the browser closed, whatever happened before.
+    async close() {
+      clearTimeout(run.timer);
+      if (run.browser) {
+        try { await run.browser.close(); } catch { /* already gone */ }
+      }
+    },
+    // Run the driver's `main`; anything it throws is exit 1 with the error's first line.
+    main(body) {
+      body().catch((e) => run.finish(1, { error: String(e && e.message ? e.message : e).split('\n')[0] }));
     },
   };
   return run;

@@ -89,7 +89,7 @@ async function main() {
   } catch (e) {
     return finish(2, { error: e.message });
   }
-  const timer = run.limit(o.timeout);
+  run.limit(o.timeout);
 
   const html = path.resolve(o.html);
   if (!existsSync(html)) return finish(2, { error: `no such page ${html}` });
@@ -130,14 +130,9 @@ async function main() {
       }
     }
     return finish(0, { ok: true });
-  } catch (e) {
-    return finish(1, { error: e.message.split('\n')[0] });
   } finally {
-    clearTimeout(timer);
-    if (run.browser) {
-      try { await run.browser.close(); } catch { /* already gone */ }
-    }
+    await run.close();
   }
 }
 
-main().catch((e) => finish(1, { error: String(e && e.message ? e.message : e) }));
+run.main(main);

@@ -75,7 +75,7 @@ async function main() {
   } catch (e) {
     return finish(2, { error: e.message });
   }
-  const timer = run.limit(opts.timeout);
+  run.limit(opts.timeout);
 
   const model = path.resolve(opts.model);
   if (!existsSync(model) || !statSync(model).isFile()) return finish(2, { error: `model not found: ${model}` });
@@ -155,14 +155,9 @@ async function main() {
       writeFileSync(pngPath, Buffer.from(png.slice('data:image/png;base64,'.length), 'base64'));
     }
     return finish(0, { ok: true, ...rest, png: pngPath });
-  } catch (e) {
-    return finish(1, { error: e.message.split('\n')[0] });
   } finally {
-    clearTimeout(timer);
-    if (run.browser) {
-      try { await run.browser.close(); } catch { /* already gone */ }
-    }
+    await run.close();
   }
 }
 
-main().catch((e) => finish(1, { error: String(e && e.message ? e.message : e) }));
+run.main(main);
