@@ -135,6 +135,28 @@ def test_read_cad_counts_what_the_file_lost(tmp_path):
         assert read_cad(REPO / "sample_cad" / name).partial is None, name
 
 
+# Losses OCCT files only in the parser's "error entities", which the check tool empties
+# (both converted ok, with the same face count, before): a misspelt PCURVE under a
+# SURFACE_CURVE, which OCCT rebuilds without a word; an IGES trimmed surface pointing past
+# the directory, whose orphaned surface OCCT then transfers on its own, untrimmed.
+@pytest.mark.parametrize("base, old, new, counted", [
+    (PANEL, "#385 = PCURVE('',#225,#386);", "#385 = PCURVX('',#225,#386);", "unresolved_references"),
+    (PATCHES, "144,71,0,0,0;      ", "144,99999,0,0,0;   ", "unreadable"),
+])
+def test_an_entity_the_parser_could_not_fill_is_a_loss(tmp_path, base, old, new, counted):
+    from prep.kernel.read import read_cad
+
+    text = base.read_text(encoding="latin-1")
+    assert text.count(old) == 1
+    src = tmp_path / f"broken{base.suffix}"
+    src.write_text(text.replace(old, new), encoding="latin-1")
+    with pytest.raises(PartialFileError) as err:
+        read_cad(src)
+    assert err.value.partial[counted] == 1 and err.value.partial["lost"] == 1
+    assert "\n" not in str(err.value) and str(err.value).startswith(f"{src}: partial file: 1 ")
+    assert read_cad(src, allow_partial=True).partial["lost"] == 1
+
+
 def test_a_part_without_triangles_is_never_ok(tmp_path, capsys):
     # A vertex at 1e30: before, the part came out with 0 triangles, reported ok.
     text = PANEL.read_text(encoding="latin-1")

@@ -39,6 +39,7 @@ from OCP.Quantity import Quantity_ColorRGBA
 from OCP.ShapeAnalysis import ShapeAnalysis_ShapeTolerance
 from OCP.STEPCAFControl import STEPCAFControl_Reader
 from OCP.StepGeom import StepGeom_GeometricRepresentationItem
+from OCP.StepRepr import StepRepr_DefinitionalRepresentation
 from OCP.StepShape import StepShape_FaceSurface, StepShape_TopologicalRepresentationItem
 from OCP.TCollection import TCollection_AsciiString, TCollection_ExtendedString
 from OCP.TColStd import TColStd_SequenceOfAsciiString
@@ -200,8 +201,13 @@ def _load_check(model, fmt: str) -> TransferCheck:
     geometry and topology count there: good corpus files carry entity types OCCT does not
     know (PRE_DEFINED_MARKER, CHARACTERIZED_ITEM_WITHIN_REPRESENTATION: PMI and
     presentation) and the illegal-type references to them, and thousands of repaired names
-    ("not a quoted String"), and lose no shape. IGES: its global check holds header
-    complaints only; an entity of an unknown standard type number is lost.
+    ("not a quoted String"), and lose no shape. An entity whose own parameters failed is
+    kept by the parser as an "error entity" with its check in a report entity, out of reach
+    of the check tool: a surface curve that lost its misspelt PCURVE, a definitional
+    representation that lost its misspelt 2D B-spline. IGES: its global check holds header
+    complaints only; an entity of an unknown standard type number is lost, and so is one
+    the parser could not fill (a trimmed surface pointing past the directory: OCCT then
+    transfers the orphaned surface on its own, untrimmed, and no face count shows it).
     """
     messages: list[str] = []
     unreadable = unresolved = dropped = unknown = 0
@@ -220,19 +226,42 @@ def _load_check(model, fmt: str) -> TransferCheck:
             else:
                 continue
             messages.append(_one_line(text))
+        # A pcurve's 2D curve sits in a definitional representation, which is neither.
         shape_kinds = [k.get_type_descriptor_s() for k in (StepGeom_GeometricRepresentationItem,
-                                                          StepShape_TopologicalRepresentationItem)]
+                                                          StepShape_TopologicalRepresentationItem,
+                                                          StepRepr_DefinitionalRepresentation)]
+
+        def illegal_refs(number: int, check) -> None:
+            nonlocal dropped
+            illegal = [check.CFail(i, True) for i in range(1, check.NbFails() + 1)
+                       if "illegal type" in check.CFail(i, True)]
+            if illegal and number > 0 and number not in seen and any(
+                    model.Value(number).IsKind(k) for k in shape_kinds):
+                seen.add(number)
+                dropped += len(illegal)
+                messages.extend(_one_line(f"{_step_id(number)}: {text}") for text in illegal)
+
+        seen: set[int] = set()
+        # Before the check tool: it leaves the error entities' checks empty.
+        for number in _error_entities(model):
+            check = model.ReportEntity(number).Check()
+            # An illegal type because the reference is unresolved: counted above already.
+            if not any("unresolved" in check.CFail(i, True) for i in range(1, check.NbFails() + 1)):
+                illegal_refs(number, check)
         checks = Interface_CheckTool(model).CheckList()
         checks.Start()
         while checks.More():
-            number, check = checks.Number(), checks.Value()
-            illegal = [check.CFail(i, True) for i in range(1, check.NbFails() + 1)
-                       if "illegal type" in check.CFail(i, True)]
-            if illegal and number > 0 and any(model.Value(number).IsKind(k) for k in shape_kinds):
-                dropped += len(illegal)
-                messages.extend(_one_line(f"{_step_id(number)}: {text}") for text in illegal)
+            illegal_refs(checks.Number(), checks.Value())
             checks.Next()
     else:
+        for number in _error_entities(model):
+            check = model.ReportEntity(number).Check()
+            # Curves and surfaces (1xx), B-rep topology (5xx), subfigures (308, 408); a
+            # damaged name, colour or note (406, 314, 212) loses no shape.
+            kind = model.Value(number).TypeNumber()
+            if check.NbFails() and (100 <= kind < 200 or 500 <= kind < 600 or kind in (308, 408)):
+                unreadable += 1
+                messages.append(_one_line(f"entity {number} of the file (type {kind}): {check.CFail(1, True)}"))
         entities = model.Entities()
         entities.SelectType(IGESData_UndefinedEntity.get_type_descriptor_s(), True)
         entities.Start()
@@ -245,6 +274,11 @@ def _load_check(model, fmt: str) -> TransferCheck:
             entities.Next()
     return TransferCheck(entities=int(model.NbEntities()), unreadable=unreadable, unknown_types=unknown,
                          unresolved_references=unresolved + dropped, messages=tuple(messages[:MAX_MESSAGES]))
+
+
+def _error_entities(model) -> list[int]:
+    """Numbers of the entities the parser kept with failed parameters (1-based)."""
+    return [i for i in range(1, model.NbEntities() + 1) if model.IsErrorEntity(i)]
 
 
 def _step_id(number: int) -> str:
