@@ -41,7 +41,9 @@ from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound
 from OCP.TopTools import TopTools_IndexedDataMapOfShapeListOfShape, TopTools_IndexedMapOfShape
 
+from prep.kernel import geometry
 from prep.kernel.read import CadPrototype
+from prep.kernel.triangulation import FaceTriangulation, copy_triangulations
 from prep.errors import TessellationError
 from prep.mesh.part import Part
 from prep.mesh.subdivide import boundary_edges, split_edges, unique_edges
@@ -107,6 +109,7 @@ class MeshReport:
     faces_unmeshed: int
     faces_area_mismatch: int
     faces_unmeasured: int
+    faces_occt_geometry: int
     rounds: int
     estimated_triangles: int
     seconds_mesh: float
@@ -288,25 +291,22 @@ def _branch(surf, kind, rho, z) -> np.ndarray:
     return np.where(d[0] <= d[1], 1.0, -1.0)
 
 
-def _extract_face(face) -> _FaceMesh | None:
-    loc = TopLoc_Location()
-    tri = BRep_Tool.Triangulation_s(face, loc)
-    if tri is None or tri.NbTriangles() == 0:
+def _extract_face(face, copied: FaceTriangulation | None = None) -> _FaceMesh | None:
+    """The face's mesh in the part frame, or None where it has no triangles. `copied` is
+    the face's entry from `copy_triangulations` where the caller copied many faces in one
+    call (the copy costs far less per face that way); None copies it here."""
+    tri = copied if copied is not None else copy_triangulations([face])[0]
+    if tri is None:
         return None
-    n, m = tri.NbNodes(), tri.NbTriangles()
-    local = np.array([tri.Node(i).Coord() for i in range(1, n + 1)], dtype=np.float64)
-    trsf = loc.Transformation()
-    rot = np.array([[trsf.Value(i, j) for j in (1, 2, 3)] for i in (1, 2, 3)])
-    shift = np.array([trsf.Value(i, 4) for i in (1, 2, 3)])
-    positions = local @ rot.T + shift
-    tris = np.array([tri.Triangle(i).Get() for i in range(1, m + 1)], dtype=np.int64) - 1
+    n = len(tri.nodes)
+    positions = tri.nodes @ tri.rotation.T + tri.translation
+    tris = tri.triangles
     has_surface = BRep_Tool.Surface_s(face) is not None if _has_geometry(face) else False
-    uv = (np.array([tri.UVNode(i).Coord() for i in range(1, n + 1)], dtype=np.float64)
-          if tri.HasUVNodes() else np.zeros((n, 2)))
-    if has_surface and tri.HasUVNodes():
+    uv = tri.uv if tri.uv is not None else np.zeros((n, 2))
+    if has_surface and tri.uv is not None:
         normals = _surface_normals(face, BRepAdaptor_Surface(face, True), uv, positions)
-    elif tri.HasNormals():
-        normals = _unit_or_nan(np.array([tri.Normal(i).Coord() for i in range(1, n + 1)]) @ rot.T)
+    elif tri.normals is not None:
+        normals = _unit_or_nan(tri.normals @ tri.rotation.T)
     else:
         normals = np.full((n, 3), np.nan)
     if face.Orientation() == TopAbs_REVERSED:
@@ -368,12 +368,23 @@ def distances(face, pts: np.ndarray, uvs: np.ndarray) -> np.ndarray | None:
     d = _analytic_distance(adaptor, adaptor.GetType(), pts)
     if d is not None:
         return d
-    # Newton projection from the interpolated (u, v), done inside OCCT; it falls back to
-    # a global search where Newton fails.
-    sas = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face))
     out = np.empty(len(pts))
+    todo = np.ones(len(pts), dtype=bool)
+    ev = geometry.cached_evaluator(face)
+    if ev is not None and ev.compiled:
+        # Newton from the interpolated (u, v) over all samples at once (tests/test_geometry.py
+        # holds it to OCCT's projector below within 1e-6 mm); the feet it leaves on a
+        # bound of the surface go to OCCT.
+        dist, _, ok = geometry.project(ev, pts, uvs, float(np.abs(pts).max(initial=1.0)))
+        out[ok] = dist[ok]
+        todo = ~ok
+    if not todo.any():
+        return out
+    # OCCT's Newton projection from the interpolated (u, v); it falls back to a global
+    # search where Newton fails.
+    sas = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face))
     p3, p2 = gp_Pnt(), gp_Pnt2d()
-    for i in range(len(pts)):
+    for i in np.flatnonzero(todo).tolist():
         p3.SetCoord(*pts[i])
         p2.SetCoord(*uvs[i])
         sas.NextValueOfUV(p2, p3, 1e-9)
@@ -691,7 +702,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     deflection = np.full(n_faces, tol)
     _mesh(proto.shape, faces, tol, angle, settings.algo)
     t_mesh = time.perf_counter() - t_start
-    meshes: list[_FaceMesh | None] = [_extract_face(f) for f in faces]
+    meshes: list[_FaceMesh | None] = [_extract_face(f, c) for f, c in zip(faces, copy_triangulations(faces))]
 
     t0 = time.perf_counter()
     targets = np.array([max(tol, _face_tolerance(f)) for f in faces])
@@ -759,11 +770,12 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         redo = _remesh(faces, set(need_occt), adjacency, deflection, angle, settings.algo)
         t_mesh += time.perf_counter() - t0
         t0 = time.perf_counter()
-        for i in range(n_faces):
-            # BRepMesh may also replace a kept face's triangulation: compare fingerprints.
-            if i in redo or (meshes[i] is not None and _fingerprint(faces[i]) != meshes[i].fingerprint):
-                meshes[i] = _extract_face(faces[i])
-                measured[i] = meshes[i] is not None and measure(faces[i], meshes[i])
+        # BRepMesh may also replace a kept face's triangulation: compare fingerprints.
+        stale = [i for i in range(n_faces)
+                 if i in redo or (meshes[i] is not None and _fingerprint(faces[i]) != meshes[i].fingerprint)]
+        for i, copied in zip(stale, copy_triangulations([faces[i] for i in stale])):
+            meshes[i] = _extract_face(faces[i], copied)
+            measured[i] = meshes[i] is not None and measure(faces[i], meshes[i])
         t_measure += time.perf_counter() - t0
 
     if settings.max_edge_length_mm:
@@ -807,6 +819,8 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         faces_unmeshed=unmeshed,
         faces_area_mismatch=len(area_off),
         faces_unmeasured=int(n_faces - measured.sum() - unmeshed),
+        # Measured through OCCT point by point: a surface kind the bulk kernel lacks.
+        faces_occt_geometry=sum(1 for f in faces if _has_geometry(f) and geometry.cached_evaluator(f) is None),
         rounds=rounds,
         estimated_triangles=estimate,
         seconds_mesh=t_mesh,

@@ -326,6 +326,8 @@ class MeshRecord(Record):
         faces_refined: faces meshed again tighter.
         faces_over: faces still over their tolerance.
         faces_unmeasured: faces with no sample measured.
+        faces_occt_geometry: faces measured through OCCT point by point, their surface
+            being of a kind the bulk geometry (prep.kernel.geometry) does not cover.
         faces_area_mismatch: faces whose mesh area is unlike the trimmed face's.
         estimated_triangles: the triangle count predicted before meshing.
         rounds: refinement rounds.
@@ -364,6 +366,7 @@ class MeshRecord(Record):
     lods: tuple[LodLevel, ...] = ()
     instances: int = 1
     worst_deviation_at_mm: tuple[float, ...] | None = None
+    faces_occt_geometry: int = 0
 
     @classmethod
     def of(cls, *, name: str, triangles: int, mesh, healing: HealingRecord, uv: UVRecord,
@@ -382,7 +385,8 @@ class MeshRecord(Record):
             faces_area_mismatch=mesh.faces_area_mismatch, estimated_triangles=mesh.estimated_triangles,
             rounds=mesh.rounds, open_edges=healing.open_edges_after, message=mesh.message,
             healing=healing, uv=uv, materials=tuple(materials), lods=tuple(lods), instances=instances,
-            worst_deviation_at_mm=worst_deviation_at_mm)
+            worst_deviation_at_mm=worst_deviation_at_mm,
+            faces_occt_geometry=mesh.faces_occt_geometry)
 
 
 # --------------------------------------------------------------------------- file records
