@@ -156,21 +156,29 @@ def _convert(files, out_dir: Path, settings, *, quiet: bool, force: bool = False
 
     bar = None
     running: list[str] = []
-    if not quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=len(files), unit="file", file=sys.stderr, dynamic_ncols=True,
-                   disable=None)  # None: no bar when stderr is not a terminal
+    # tqdm's own rule (disable=None): no bar when stderr is not a terminal; then tqdm is
+    # not even imported (a tenth of a second before the first worker could start).
+    want_bar = not quiet and sys.stderr.isatty()
+
+    def the_bar():
+        # Made at the first event, after the first worker has started: tqdm loads while
+        # the worker loads OCCT.
+        nonlocal bar
+        if bar is None and want_bar:
+            from tqdm import tqdm
+            bar = tqdm(total=len(files), unit="file", file=sys.stderr, dynamic_ncols=True, disable=None)
+        return bar
 
     def started(source):
         running.append(Path(source).name)
-        if bar is not None:
+        if the_bar() is not None:
             bar.set_postfix_str(", ".join(running)[:60], refresh=True)
 
     def progress(entry):
         name = Path(entry["source"]).name
         if name in running:
             running.remove(name)
-        if bar is not None:
+        if the_bar() is not None:
             bar.set_postfix_str(", ".join(running)[:60] or name[:60])
             bar.update(1)
         if entry["status"] != "ok":

@@ -54,7 +54,7 @@ class ReadModel:
             (material rules match a part by any of them).
         part_settings: per prototype, `Settings.for_part(its name)`.
         instances: per prototype, how many nodes place it.
-        seconds: reading time, s.
+        seconds: reading time (with the resolving of each part's settings), s.
     """
 
     source: str
@@ -103,6 +103,25 @@ class MeshedPrototype:
     uv: object
 
 
+# The modules every conversion runs, whatever its settings: OCCT (OCP, about a second to
+# load) and the mesh stack under it (scipy). Levels of detail (pymeshlab) and textures
+# (PIL) load on first use: few runs ask for them.
+STAGE_MODULES = ("prep.kernel.read", "prep.kernel.sew", "prep.kernel.tessellate", "prep.kernel.surface",
+                 "prep.mesh.edges", "prep.mesh.heal", "prep.mesh.uv", "prep.mesh.tangents",
+                 "prep.materials.presets", "prep.gltf.write", "prep.report.inspect", "prep.report.records")
+
+
+def load_stages() -> None:
+    """Import `STAGE_MODULES`, before any stage's clock starts: loading OCCT is no part of
+    reading a file, nor loading the mesher of sewing one, so the stage times sum to the
+    conversion's. Paid once per process (by a batch worker on its first file, within the
+    part timeout, outside the file's time); later calls cost a lookup each."""
+    import importlib
+
+    for name in STAGE_MODULES:
+        importlib.import_module(name)
+
+
 def convert_file(source: str, output: str, settings, hint: dict | None = None) -> dict:
     """Convert one file and write it to `output` (runs inside a worker). Returns the
     report.json entry (`FileReport.to_dict()`) plus "resolved_key" for the batch's cache.
@@ -118,8 +137,13 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
     t0 = time.perf_counter()
     partial = None
     try:
+        load_stages()
+        t0 = time.perf_counter()  # the conversion's clock: loading the stages is no part of it
         read = read_model(source, settings)
+        t_r = time.perf_counter()
         resolved = resolved_key(read.model, read.names, read.part_settings)
+        # Resolving the parts' settings is reading's last step, and the report's time of it.
+        read = dataclasses.replace(read, seconds=read.seconds + time.perf_counter() - t_r)
         if hint is not None and hint.get("resolved") == resolved:
             # The cache hands on only entries that read back as records (cache.find).
             last = dataclasses.replace(entry_from_dict(hint["entry"]), cached=True,
@@ -151,6 +175,7 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
     `prep.report.records.FileReport` with output, bytes and the write time still None).
     Raises `PrepError` for bad data. `read`: `read_model(source, settings)` when the
     caller has it already (its time still counts in the report)."""
+    load_stages()
     t0 = time.perf_counter()
     if read is None:
         read = read_model(source, settings)
@@ -167,9 +192,13 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
     # budget fails at once, not after the others are meshed (seen: 235 s at 1e-4 mm).
     from prep.kernel.tessellate import estimate_triangles
 
+    t_e = time.perf_counter()
     estimates = [estimate_triangles(s.proto, ps.mesh_settings(s.diagonal_mm), s.diagonal_mm)
                  for s, ps in zip(sewn, read.part_settings)]
-    meshed = [mesh_and_heal(s, ps, face_presets(s.proto, read.names[k], ps), estimates[k])
+    t_p = time.perf_counter()
+    presets = [face_presets(s.proto, read.names[k], ps) for k, (s, ps) in enumerate(zip(sewn, read.part_settings))]
+    t_estimate, t_presets = t_p - t_e, time.perf_counter() - t_p
+    meshed = [mesh_and_heal(s, ps, presets[k], estimates[k])
               for k, (s, ps) in enumerate(zip(sewn, read.part_settings))]
     # A part with no triangles is never a conversion (seen: a vertex at 1e30 left one so).
     empty = [m.name for m in meshed if not m.part.n_triangles]
@@ -178,7 +207,8 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
 
         more = f"; {len(empty) - 1} more parts likewise" if len(empty) > 1 else ""
         raise TessellationError(f"part '{empty[0]}': meshing gave no triangles (no usable geometry){more}")
-    scene, report = assemble_scene(read, settings, meshed, sew_seconds=t_sew)
+    scene, report = assemble_scene(read, settings, meshed, sew_seconds=t_sew, mesh_seconds=t_estimate,
+                                   uv_seconds=t_presets)
     return scene, dataclasses.replace(report, seconds=before + time.perf_counter() - t0)
 
 
@@ -202,10 +232,13 @@ def read_model(source, settings) -> ReadModel:
                      instances=tuple(int(n) for n in instances), seconds=seconds)
 
 
-def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, sew_seconds: float):
+def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, sew_seconds: float,
+                   mesh_seconds: float = 0.0, uv_seconds: float = 0.0):
     """The materials, levels of detail and provenance of every meshed prototype, put
     together: (the `Scene`, its `FileReport`, not written; its seconds the sum of the stage
-    times, which `convert_scene` replaces by the wall time)."""
+    times, which `convert_scene` replaces by the wall time). `mesh_seconds` and
+    `uv_seconds`: time of those stages spent outside the prototypes' records (the triangle
+    budgets checked before any part is meshed; the faces' material presets), s."""
     from prep.mesh.part import Scene
     from prep.report.inspect import worst_centroid_mm
     from prep.report.records import FileReport, MeshRecord, StageSeconds
@@ -213,7 +246,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
     model, source = read.model, read.source
     parts, records, extras, lods = [], [], [], []
     materials: tuple = ()
-    t_mesh = t_measure = t_weld = t_uv = t_lod = 0.0
+    t_mesh, t_measure, t_weld, t_uv, t_lod = mesh_seconds, 0.0, 0.0, uv_seconds, 0.0
     for k, m in enumerate(meshed):
         index, materials = material_index(m.presets, materials)
         part = dataclasses.replace(m.part, face_material=index)
@@ -379,11 +412,17 @@ def mesh_and_heal(sewn: SewnPrototype, part_settings, presets: list,
 
 
 def mesh_part(sewn: SewnPrototype, part_settings, estimate: int | None = None):
-    """Tessellate and measure one (sewn) prototype: (Part, `prep.kernel.tessellate.MeshReport`)."""
+    """Tessellate and measure one (sewn) prototype: (Part, `prep.kernel.tessellate.MeshReport`).
+    The report's seconds_mesh is the stage's wall time but its measuring."""
     from prep.kernel.tessellate import mesh_prototype
 
+    t0 = time.perf_counter()
     diag = sewn.diagonal_mm  # sewing moves edges by at most the tolerance
-    return mesh_prototype(sewn.proto, part_settings.mesh_settings(diag), diagonal_mm=diag, estimate=estimate)
+    part, report = mesh_prototype(sewn.proto, part_settings.mesh_settings(diag), diagonal_mm=diag, estimate=estimate)
+    # mesh_prototype's own clocks hold OCCT's meshing and the measuring, not the copying of
+    # the triangulations into arrays or the part's assembly (measured: 0.8 s of the rim's
+    # 1.4 s at 0.5 mm).
+    return part, dataclasses.replace(report, seconds_mesh=time.perf_counter() - t0 - report.seconds_measure)
 
 
 def heal_part(part, sewn: SewnPrototype, part_settings, mesh):
@@ -397,6 +436,7 @@ def heal_part(part, sewn: SewnPrototype, part_settings, mesh):
     from prep.mesh.heal import WeldReport, heal_mesh
     from prep.report.records import HealingRecord
 
+    t0 = time.perf_counter()
     proto, sr, tol = sewn.proto, sewn.sewn, sewn.tolerance_mm
     if not part_settings.healing.weld:
         stats = edge_stats(part.positions, part.triangles, max(sewn.diagonal_mm * 1e-9, 1e-9))
@@ -417,6 +457,8 @@ def heal_part(part, sewn: SewnPrototype, part_settings, mesh):
     part, w = heal_mesh(part, tolerance_mm=tol, crease_deg=part_settings.healing.crease_deg,
                         boundary_points=points, fill_width_mm=mesh.tolerance_mm)
     t_m = time.perf_counter()
+    # The weld stage from its start: sampling the B-rep's boundary for it counts too.
+    w = dataclasses.replace(w, seconds=t_m - t0)
     healed_dev, changed, triangle_deviation = remeasure_changed(proto.faces, unhealed, part)
     part = dataclasses.replace(part, triangle_deviation=triangle_deviation)
     return part, HealingRecord.of(sewing_tolerance_mm=tol, sew=sr, weld=w, welded=True, triangles_changed=changed,

@@ -1,4 +1,4 @@
-"""Convert many CAD files, each in a worker process, into GLB files and one report.
+"""Convert many CAD files, in worker processes, into GLB files and one report.
 
 In:  CAD file paths, an output directory, a `prep.config.settings.Settings`.
 Out: OUT/<name>.glb per converted file and OUT/report.json (`prep.report.records.Report`;
@@ -6,8 +6,9 @@ Out: OUT/<name>.glb per converted file and OUT/report.json (`prep.report.records
      file gets a report entry with its error and no GLB.
 Units: mm in the report (deviations, lengths), seconds for times, bytes for sizes.
 
-Each file runs in a separate process (`prep.jobs.worker`, or `prep.jobs.cluster` on Dask);
-the conversion itself is `prep.pipeline.convert_file`.
+Files convert in worker processes, started once per batch and reused (`prep.jobs.worker`,
+or `prep.jobs.cluster` on Dask); the conversion itself is `prep.pipeline.convert_file`.
+This process loads neither OCCT nor the mesh stack (numpy alone).
 """
 
 from __future__ import annotations
@@ -65,7 +66,6 @@ def run_batch(files: list[Path], out_dir: Path, settings, *, jobs: int = 1, prog
 
 def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force, skipped) -> dict:
     from prep.jobs import cache
-    from prep.report.records import FailedFile, Report, SkippedPath, Totals, entry_from_dict
 
     _remove_stale_temps(out_dir)
     _check_report_paths(files, out_dir)
@@ -79,6 +79,8 @@ def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force
     timeout = float(settings.jobs.part_timeout_s)
 
     def finish(entry: dict) -> None:
+        from prep.report.records import entry_from_dict
+
         resolved = entry.pop("resolved_key", None)
         # Through its record: a cache hit's JSON (keys sorted) reads like a fresh entry.
         entry = entry_from_dict(entry).to_dict()
@@ -97,38 +99,64 @@ def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force
         if progress:
             progress(entry)
 
+    dask = settings.jobs.executor == "dask" or bool(settings.jobs.scheduler)
     todo = []
-    for f, n in zip(files, names):
-        src, out = str(f), str(out_dir / n)
-        clash = next((p for p in cache.outputs_of(out) if os.path.realpath(p) in inputs), None)
-        if clash is not None:
-            finish(FailedFile(source=src, error=f"{src}: not converted: its output {clash} would overwrite "
-                              "an input; rename the input or choose another -o", seconds=0.0).to_dict())
-            continue
-        if settings.jobs.cache:
-            t_k = time.perf_counter()
-            try:
-                keys[src], contents[src] = cache.keys(src, settings)
-            except OSError:
-                keys[src] = contents[src] = None  # unreadable: the conversion reports why
-            hit, hint = (None, None) if force else cache.find(out, keys[src], contents[src])
-            if hit is not None:
-                finish(dict(hit, cached=True, seconds=time.perf_counter() - t_k))
+    pool = None
+    try:
+        for f, n in zip(files, names):
+            src, out = str(f), str(out_dir / n)
+            clash = next((p for p in cache.outputs_of(out) if os.path.realpath(p) in inputs), None)
+            if clash is not None:
+                from prep.report.records import FailedFile
+
+                finish(FailedFile(source=src, error=f"{src}: not converted: its output {clash} would overwrite "
+                                  "an input; rename the input or choose another -o", seconds=0.0).to_dict())
                 continue
-            cache.forget(out)  # rebuilt now: a kill before the new record must not trust the old
-            todo.append((src, out, settings, hint))
-            continue
-        todo.append((src, out, settings))
+            task = (src, out, settings)
+            if settings.jobs.cache:
+                t_k = time.perf_counter()
+                try:
+                    keys[src], contents[src] = cache.keys(src, settings)
+                except OSError:
+                    keys[src] = contents[src] = None  # unreadable: the conversion reports why
+                hit, hint = (None, None) if force else cache.find(out, keys[src], contents[src])
+                if hit is not None:
+                    finish(dict(hit, cached=True, seconds=time.perf_counter() - t_k))
+                    continue
+                cache.forget(out)  # rebuilt now: a kill before the new record must not trust the old
+                task = (src, out, settings, hint)
+            if dask:
+                todo.append(task)
+                continue
+            if pool is None:
+                from prep.jobs.worker import LocalPool
 
-    if todo and (settings.jobs.executor == "dask" or settings.jobs.scheduler):
-        from prep.jobs.cluster import run_dask
+                pool = LocalPool(jobs, timeout, finish, started)
+            # A worker starts on its first file at once, and loads OCCT while this
+            # process checks the other inputs.
+            pool.submit(task)
+        if pool is not None:
+            _load_report_modules(settings)  # meanwhile, on the other core
+            pool.run()
+            pool.release()  # the workers exit while the report is written
+        elif todo:
+            from prep.jobs.cluster import run_dask
 
-        run_dask(todo, settings, jobs, timeout, finish)
-    elif todo:
-        from prep.jobs.worker import run_local
+            run_dask(todo, settings, jobs, timeout, finish)
+        return _write_report([results[str(f)] for f in files], skipped, out_dir, settings, write_errors, t0)
+    finally:
+        if pool is not None:
+            pool.close()
 
-        run_local(todo, jobs, timeout, finish, started)
-    parts = [results[str(f)] for f in files]
+
+def _write_report(parts: list[dict], skipped, out_dir: Path, settings, write_errors: list[str],
+                  t0: float) -> dict:
+    """The converted files' entries and the skipped paths' into OUT/report.json (and
+    report.html, previews, validation as the settings ask); returns the report. `t0`:
+    the batch's start (perf_counter), for its total time."""
+    from prep.report.records import Report, SkippedPath, Totals, entry_from_dict
+
+    parts = list(parts)
     for path, why in skipped:
         _log.warning("skipped: %s: %s", path, why)
         parts.append(SkippedPath(source=str(path), error=f"{path}: skipped: {why}").to_dict())
@@ -154,6 +182,15 @@ def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force
 
 _log = logging.getLogger(__name__)
 REPORT_FILES = ("report.json", "report.html")
+
+
+def _load_report_modules(settings) -> None:
+    """Import what the batch needs once its files are converted (the records, the page),
+    while its workers start: then they are loaded by the time the last file is done."""
+    import prep.report.records  # noqa: F401
+
+    if settings.output.report_html:
+        import prep.report.html  # noqa: F401
 
 
 def _write_error(errors: list[str], message: str) -> None:

@@ -1,4 +1,4 @@
-"""Worker processes for the batch: each file converted in a process of its own.
+"""Worker processes for the batch: every file converted outside the batch's own process.
 
 In:  tasks (source, output, settings[, cache hint]), a worker count, a per-file timeout.
 Out: each file's report entry, passed to the caller's `finish` as it completes; a worker
@@ -6,8 +6,12 @@ Out: each file's report entry, passed to the caller's `finish` as it completes; 
      could not start gives a failed entry.
 Units: seconds, MB.
 
-Each file runs in a separate process: OCCT can crash or hang on bad data, and a crash
-must cost one file, not the batch.
+Files convert in worker processes: OCCT can crash or hang on bad data, and a crash must
+cost one file, not the batch. A worker converts one file at a time and is reused for the
+next (`LocalPool`), so that its start-up (an interpreter, OCCT, the mesh stack: a second
+or more) is paid once per worker rather than per file; a crash, a timeout or running out
+of memory costs that worker, which a fresh one replaces. The batch's own process imports
+none of the stages.
 
 A worker never outlives its batch, however the batch ends (kill -9, killpg, `timeout`):
   * the kernel kills it when the batch dies (PR_SET_PDEATHSIG, where the batch started it
@@ -31,20 +35,23 @@ import struct
 import sys
 import threading
 import time
-
-from prep.pipeline import convert_file
+from collections import deque
 
 GUARD_PERIOD_S = 0.25
 # The batch kills a file at the part timeout; the guardian only when the batch has not
 # (it is gone, or stuck): later, so that the batch's own "timed out" entry comes first.
 PART_TIMEOUT_GRACE_S = 5.0
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
+# A worker's first message: its code runs. One that dies before sending it could not start
+# (an interpreter that cannot be executed dies so, and the batch may not see the exec fail).
+UP = "up"
 
 
 def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False) -> None:
     """Worker process: convert the files it is sent until it gets None. `batch_pid` is
     the batch process that started it (None: no guardian, as before); `die_with_batch`
     asks the kernel to kill it when the batch dies."""
+    conn.send(UP)  # it runs: a death from here on is the file's, not the start's
     # Its own process group, so that killing the worker also kills the sewing child it
     # may have forked (prep.kernel.sew.sew's time bound), which would otherwise run on.
     os.setpgrp()
@@ -65,13 +72,17 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
         writes_only_for(batch_pid)
         # The sewing child (a fork) dies with this worker, not just with the guardian.
         os.register_at_fork(after_in_child=_die_with_parent)
+    # Here, not at the top: the batch imports this module too, and must not load the
+    # stages (OCCT and the mesh stack) that only its workers run.
+    from prep.pipeline import convert_file
+
     while True:
         try:
             message = conn.recv()
         except (EOFError, OSError):
-            return  # the parent is gone (a Dask worker shut down): nothing left to do
+            _exit_now()  # the parent is gone (a Dask worker shut down): nothing left to do
         if message is None:
-            return
+            _exit_now()
         task, timeout = message
         limit_memory(task[2].jobs.memory_limit_mb)
         if deadline is not None:
@@ -83,6 +94,17 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
         if deadline is not None:
             deadline.set(0.0)
         conn.send(entry)
+
+
+def _exit_now() -> None:
+    """End the worker without the interpreter's teardown, which frees OCCT's and the mesh
+    stack's module state one object at a time: measured 1.2 s after a one-box batch, all
+    of it waited for by the batch. Nothing of the worker's needs it: its outputs are
+    renamed and synced before it answers, and its guardian then ends the process group."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed or broken stream: nothing to flush
+            stream.flush()
+    os._exit(0)
 
 
 def _die_with_parent() -> None:
@@ -186,8 +208,9 @@ def limit_memory(limit_mb: float | None) -> None:
     # Load the libraries first: their start-up allocations are not the file's, and
     # OpenBLAS (under scipy) retries a failed allocation at load forever (seen: a worker
     # spinning for 10 minutes under a 300 MB cap) instead of failing.
-    for name in ("scipy.linalg", "scipy.spatial", "prep.kernel.read", "prep.kernel.sew", "prep.kernel.tessellate",
-                 "prep.mesh.heal", "prep.mesh.uv", "prep.mesh.tangents", "prep.gltf.write", "prep.mesh.lod", "pymeshlab"):
+    from prep.pipeline import STAGE_MODULES
+
+    for name in ("scipy.linalg", *STAGE_MODULES, "prep.mesh.lod", "pymeshlab"):
         try:
             importlib.import_module(name)
         except ImportError:
@@ -209,11 +232,15 @@ class Slot:
         self.conn = None
         self.task = None
         self.started = 0.0
+        self.released = False  # told to exit (`release`): takes no task more
+        self.up = False  # its worker has said `UP`
 
     def start(self, task, timeout: float = float("inf")) -> None:
         """Send `task` to the worker (started first where there is none); `timeout` is the
         part timeout, which the worker's guardian holds it to. Raises OSError (or another
         multiprocessing error) when no worker process can be started."""
+        if self.released:
+            self.kill()  # it is exiting: a fresh one takes the task
         if self.proc is None or not self.proc.is_alive():
             parent, child = self.ctx.Pipe()
             # Not a daemon: a daemonic process may not fork the sewing child. run_batch
@@ -224,7 +251,7 @@ class Slot:
                 proc.start()
             finally:
                 child.close()
-            self.proc, self.conn = proc, parent
+            self.proc, self.conn, self.up = proc, parent, False
         self.conn.send((task, timeout))
         self.task = task
         self.started = time.monotonic()
@@ -242,11 +269,21 @@ class Slot:
 
             remove_gz_copies(pid)  # a gzip input it was unpacking when it died
         self.proc = self.conn = self.task = None
+        self.released = False
+
+    def release(self) -> None:
+        """Tell an idle worker to exit, without waiting for it: it ends while the batch
+        writes its report, and `stop` then only reaps it."""
+        if self.proc is not None and self.task is None and not self.released:
+            with contextlib.suppress(OSError):  # it may have died meanwhile: stop() copes
+                self.conn.send(None)
+            self.released = True
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.is_alive():
             with contextlib.suppress(OSError):  # it may die meanwhile: kill() copes
-                self.conn.send(None)
+                if not self.released:
+                    self.conn.send(None)
                 self.proc.join(timeout=10)
         self.kill()
 
@@ -266,37 +303,70 @@ def failed_entry(src: str, error: str, seconds: float | None) -> dict:
     return WorkerFailure(source=src, error=error, seconds=seconds).to_dict()
 
 
-def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=None,
-               slots: list | None = None) -> None:
-    """Run `tasks` (source, output, settings) on `jobs` worker processes, or on the given
-    `slots`, which are then kept running for the caller's next call."""
-    from multiprocessing.connection import wait
+def ran_out_of_memory(entry: dict) -> bool:
+    """Whether a worker's entry says its file ran out of memory (`prep.pipeline.convert_file`
+    words it so): that worker is replaced, since what it holds after a failed allocation
+    (fragmented heap, OCCT's state after Standard_OutOfMemory) is no start for the next file."""
+    return entry.get("status") == "failed" and "out of memory" in (entry.get("error") or "")
 
-    from prep.kernel.formats import remove_gz_copies
 
-    remove_gz_copies()  # left by the workers of a batch that was killed
-    pending = list(reversed(tasks))  # pop() from the end keeps the input order
-    keep = slots is not None
-    if slots is None:
+class LocalPool:
+    """Up to `jobs` worker processes, converting tasks (source, output, settings[, hint]) as
+    they are submitted; each entry goes to `finish` as its file completes, each start to
+    `started(source)`.
+
+    A worker is started with its first task, so that it loads OCCT while the batch is still
+    checking its other inputs, and is then reused for the next tasks: the start-up (a
+    fresh interpreter, OCCT and the mesh stack, a second or more) is paid once per worker,
+    not per file. One that crashed, ran past `timeout` or ran out of memory is replaced
+    by a fresh one for the next task. Given `slots`, it runs on those and leaves them
+    running for the caller's next pool (`close` stops only the workers it started).
+    """
+
+    def __init__(self, jobs: int, timeout: float, finish, started=None, slots: list | None = None):
+        from prep.kernel.formats import remove_gz_copies
+
+        remove_gz_copies()  # left by the workers of a batch that was killed
+        self.jobs, self.timeout, self.finish, self.started = max(1, jobs), timeout, finish, started
+        self.keep = slots is not None
+        self.slots: list[Slot] = list(slots or ())
+        self.pending: deque = deque()
         # spawn: a forked child would inherit OCCT's global state and threads mid-flight.
-        ctx = multiprocessing.get_context("spawn")
-        slots = [Slot(ctx) for _ in range(max(1, min(jobs, len(pending))))]
-    try:
-        while pending or any(s.task for s in slots):
-            for slot in slots:
-                while slot.task is None and pending:
-                    task = pending.pop()
-                    try:
-                        slot.start(task, timeout)
-                    except Exception as err:  # fork/exec failed: no process, so no file converts here
-                        slot.kill()
-                        why = " ".join(str(err).split()) or type(err).__name__
-                        finish(failed_entry(task[0], f"{task[0]}: could not start a worker process "
-                                            f"({type(err).__name__}: {why})", None))
-                        continue
-                    if started:
-                        started(slot.task[0])
-            busy = [s for s in slots if s.task]
+        self._ctx = multiprocessing.get_context("spawn")
+
+    def submit(self, task: tuple) -> None:
+        """Queue `task`; it starts at once where a worker is free or one more may start."""
+        self.pending.append(task)
+        self._feed()
+
+    def _feed(self) -> None:
+        while self.pending:
+            slot = next((s for s in self.slots if s.task is None), None)
+            if slot is None:
+                if self.keep or len(self.slots) >= self.jobs:
+                    return
+                slot = Slot(self._ctx)
+                self.slots.append(slot)
+            task = self.pending.popleft()
+            try:
+                slot.start(task, self.timeout)
+            except Exception as err:  # fork/exec failed: no process, so no file converts here
+                slot.kill()
+                why = " ".join(str(err).split()) or type(err).__name__
+                self.finish(failed_entry(task[0], f"{task[0]}: could not start a worker process "
+                                         f"({type(err).__name__}: {why})", None))
+                continue
+            if self.started:
+                self.started(task[0])
+
+    def run(self) -> None:
+        """Until every submitted task has finished."""
+        from multiprocessing.connection import wait
+
+        timeout = self.timeout
+        while self.pending or any(s.task for s in self.slots):
+            self._feed()
+            busy = [s for s in self.slots if s.task]
             if not busy:
                 continue
             now = time.monotonic()
@@ -311,25 +381,56 @@ def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=Non
                         late = time.monotonic() - slot.started > timeout
                         code = slot.exit_code()
                         limit = slot.task[2].jobs.memory_limit_mb
+                        up = slot.up
                         slot.kill()
+                        if not up:
+                            self.finish(failed_entry(src, f"{src}: could not start a worker process (it ended "
+                                                     f"before running, {exit_reason(code)})", None))
+                            continue
                         if late:  # its guardian killed it: the batch was held up past the deadline
-                            finish(failed_entry(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
-                                                "the worker was killed", timeout))
+                            self.finish(failed_entry(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
+                                                     "the worker was killed", timeout))
                             continue
                         why = (f"; memory_limit_mb is {limit:g}, so it may have run out of memory"
                                if limit else "")
                         if code == -signal.SIGKILL and not limit:
                             why = "; killed from outside the batch (the kernel's out-of-memory killer?)"
-                        finish(failed_entry(src, f"{src}: the worker process crashed ({exit_reason(code)}) "
-                                            f"inside OCCT on this file{why}", None))
+                        self.finish(failed_entry(src, f"{src}: the worker process crashed ({exit_reason(code)}) "
+                                                 f"inside OCCT on this file{why}", None))
+                        continue
+                    if entry == UP:
+                        slot.up = True
                         continue
                     slot.task = None
-                    finish(entry)
+                    if ran_out_of_memory(entry):
+                        slot.stop()  # the next task starts a fresh worker in this slot
+                    self.finish(entry)
                 elif time.monotonic() - slot.started > timeout:
                     slot.kill()
-                    finish(failed_entry(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
-                                        "the worker was killed", timeout))
-    finally:
-        if not keep:
-            for slot in slots:
+                    self.finish(failed_entry(src, f"{src}: timed out after {timeout:g} s (part_timeout_s); "
+                                             "the worker was killed", timeout))
+
+    def release(self) -> None:
+        """Tell the idle workers this pool started to exit, without waiting (`Slot.release`)."""
+        if not self.keep:
+            for slot in self.slots:
+                slot.release()
+
+    def close(self) -> None:
+        """Stop the workers this pool started (every one, however the batch ends)."""
+        if not self.keep:
+            for slot in self.slots:
                 slot.stop()
+
+
+def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=None,
+              slots: list | None = None) -> None:
+    """Run `tasks` (source, output, settings) on `jobs` worker processes (`LocalPool`), or
+    on the given `slots`, which are then kept running for the caller's next call."""
+    pool = LocalPool(jobs, timeout, finish, started, slots)
+    try:
+        for task in tasks:
+            pool.submit(task)
+        pool.run()
+    finally:
+        pool.close()

@@ -15,6 +15,18 @@ Modules: scene (glTF loading), renderer (moderngl passes), camera, lights, envir
 reference (numpy twin of the shaders), cli (`prep preview`, `prep view`), window.
 """
 
-from prep.render.api import preview_file, render_file, render_scene, turntable_paths
-
 __all__ = ["render_file", "render_scene", "preview_file", "turntable_paths"]
+
+
+# Loaded on first use (PEP 562): `prep batch` registers `prep preview` and `prep view`
+# (prep.render.cli), and must not pay for the renderer's numpy and GL stack to do so.
+def __getattr__(name: str):
+    if name in __all__:
+        from prep.render import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'prep.render' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))
