@@ -29,6 +29,8 @@ from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS
 
+from prep.kernel import geometry
+
 
 @dataclass(frozen=True, eq=False)
 class FaceGeometry:
@@ -73,9 +75,14 @@ class FaceSurfaces:
         return 0 <= f < len(self.faces) and BRep_Tool.Surface_s(self.faces[f], TopLoc_Location()) is not None
 
     def derivatives(self, f: int, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Su (k, 3), Sv (k, 3)): OCCT's first derivatives at (u, v) (k, 2) on face `f`,
-        in the part frame (the adaptor applies the face's location, as the tessellation's
-        evaluation does). Call only where `has_surface(f)`."""
+        """(Su (k, 3), Sv (k, 3)): the exact first derivatives at (u, v) (k, 2) on face `f`,
+        in the part frame (the face's location applied, as the tessellation's evaluation
+        does): in bulk (`prep.kernel.geometry`), or OCCT's point by point for a surface
+        kind that lacks. Call only where `has_surface(f)`."""
+        ev = geometry.cached_evaluator(self.faces[f])
+        if ev is not None:
+            _, su, sv = ev.d1(uv)
+            return su, sv
         adaptor = self._adaptors.get(f)
         if adaptor is None:
             adaptor = self._adaptors[f] = BRepAdaptor_Surface(self.faces[f], True)
