@@ -675,6 +675,10 @@ def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, c
                 stages["heal"] = max(sbs["weld"] - extra["weld"], 0.0)
                 stages["uv"], stages["tangents"] = extra["uv"], extra["tangents"]
                 mesh = read_glb(pr["glb"], 1000.0)  # prep writes metres
+                # and turns the CAD's Z up to glTF's Y up (cascadio does not): turn it back,
+                # into the B-rep's frame. (Missed before, every prep deviation here was off.)
+                p = mesh["positions"]
+                mesh["positions"] = np.column_stack([p[:, 0], -p[:, 2], p[:, 1]])
                 m = _mesh_numbers(mesh, dist)
                 m["bytes"] = entry["bytes"]
                 m["bytes_textured"] = extra["textured_bytes"]

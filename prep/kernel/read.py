@@ -227,16 +227,16 @@ def _load_check(model, fmt: str) -> TransferCheck:
                 continue
             messages.append(_one_line(text))
         # A pcurve's 2D curve sits in a definitional representation, which is neither.
-        shape_kinds = [k.get_type_descriptor_s() for k in (StepGeom_GeometricRepresentationItem,
-                                                          StepShape_TopologicalRepresentationItem,
-                                                          StepRepr_DefinitionalRepresentation)]
+        # isinstance on OCP's downcast wrapper, not IsKind: that costs 1 ms a call (measured:
+        # 0.4 s of reading U_Joint_2, whose PMI holds 182 illegal-type references).
+        shape_kinds = (StepGeom_GeometricRepresentationItem, StepShape_TopologicalRepresentationItem,
+                       StepRepr_DefinitionalRepresentation)
 
         def illegal_refs(number: int, check) -> None:
             nonlocal dropped
             illegal = [check.CFail(i, True) for i in range(1, check.NbFails() + 1)
                        if "illegal type" in check.CFail(i, True)]
-            if illegal and number > 0 and number not in seen and any(
-                    model.Value(number).IsKind(k) for k in shape_kinds):
+            if illegal and number > 0 and number not in seen and isinstance(model.Value(number), shape_kinds):
                 seen.add(number)
                 dropped += len(illegal)
                 messages.extend(_one_line(f"{_step_id(number)}: {text}") for text in illegal)

@@ -866,11 +866,12 @@ def _area_mismatch(faces, meshes, tol: float) -> list[tuple[int, float, float]]:
         p = m.positions[m.tris]
         mesh_area = 0.5 * float(np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
         # Facets cut corners of a curved boundary: up to about tol times the perimeter,
-        # taken as that of a square of the same area, twice. OCCT's default Gauss rule is
-        # fast but was measured 30% off on a small trimmed B-spline face
-        # (tough_second_order, face 835): a face it flags is integrated again adaptively
-        # (relative precision 1e-4; 5x the cost, so only for suspects).
-        BRepGProp.SurfaceProperties_s(face, props)
+        # taken as that of a square of the same area, twice. OCCT's default Gauss rule
+        # was measured 30% off on a small trimmed B-spline face (tough_second_order,
+        # face 835), and its adaptive rule at a relative precision of 1e-3 measured 0.3 to
+        # 3x its time (U_Joint_2: 0.075 s against 0.25 s for 133 faces): that first, and a
+        # face it flags integrated again at 1e-4.
+        BRepGProp.SurfaceProperties_s(face, props, 1e-3)
         brep_area = abs(float(props.Mass()))
         # A zero or non-finite area is OCCT failing to integrate an invalid face
         # (measured on trj3_s1-al), not evidence about the mesh.
