@@ -225,16 +225,23 @@ def _surface_normals(face, adaptor, uv, positions) -> np.ndarray:
             vote += float(np.dot(np.cross(du.Coord(), dv.Coord()), grad[i]))
         return grad if vote >= 0 else -grad
     ev = geometry.cached_evaluator(face)
-    if ev is not None:
-        _, su, sv = ev.d1(uv)
-        return _unit_or_nan(np.cross(su, sv))
+    _, su, sv = ev.d1(uv) if ev is not None else _occt_d1(adaptor, uv)
+    return _unit_or_nan(np.cross(su, sv))
+
+
+def _occt_d1(adaptor, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """OCCT's points, Su and Sv (each (k, 3)) at (u, v) (k, 2), one call a point: the path
+    for the surface kinds `prep.kernel.geometry` lacks."""
+    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    pts = np.empty((len(uv), 3))
     su = np.empty((len(uv), 3))
     sv = np.empty((len(uv), 3))
     for i in range(len(uv)):
         adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
+        pts[i] = pnt.Coord()
         su[i] = du.Coord()
         sv[i] = dv.Coord()
-    return _unit_or_nan(np.cross(su, sv))
+    return pts, su, sv
 
 
 def _unit_or_nan(v: np.ndarray) -> np.ndarray:
@@ -502,19 +509,7 @@ def measure(face, fm: _FaceMesh, old: _FaceMesh | None = None, kept: np.ndarray 
 def _evaluate(face, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact points (s, 3) mm and outward unit normals (s, 3) at (u, v) (s, 2)."""
     ev = geometry.cached_evaluator(face)
-    if ev is not None:
-        pts, su, sv = ev.d1(uv)
-    else:  # a surface kind the bulk geometry lacks: OCCT point by point
-        adaptor = BRepAdaptor_Surface(face, True)
-        pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
-        pts = np.empty((len(uv), 3))
-        su = np.empty((len(uv), 3))
-        sv = np.empty((len(uv), 3))
-        for i in range(len(uv)):
-            adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
-            pts[i] = pnt.Coord()
-            su[i] = du.Coord()
-            sv[i] = dv.Coord()
+    pts, su, sv = ev.d1(uv) if ev is not None else _occt_d1(BRepAdaptor_Surface(face, True), uv)
     nor = _unit_or_nan(np.cross(su, sv))
     if face.Orientation() == TopAbs_REVERSED:
         nor = -nor
