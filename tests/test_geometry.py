@@ -159,8 +159,9 @@ def compare_file(path: Path, seed: int = 0) -> dict:
             st["occt_farther"] += int((agrees & (diff[differ] < 0)).sum())
             sample = np.arange(len(pts)) < n_samples
             sel = converged & inside & sample & ~differ
-            st["distance"] = max(st["distance"], float(np.abs(diff)[converged & inside & sample & ~(differ & ~wrong)]
-                                                      .max(initial=0.0)))
+            # Samples held to OCCT: all but those where prep is the global minimum.
+            held = converged & inside & sample & ~(differ & ~wrong)
+            st["distance"] = max(st["distance"], float(np.abs(diff)[held].max(initial=0.0)))
             # The same foot, to what the distances fix of it: a foot e away along a
             # surface of curvature radius R (at most the part's size, here) changes the
             # distance by e^2 / 2R, so equal distances leave sqrt(2 R |diff|) free.

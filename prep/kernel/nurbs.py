@@ -6,16 +6,18 @@ In:  a packed surface (`prep.kernel.geometry` builds it from OCCT's data): `ints
      (kind, u degree, v degree, curve kind, curve degree), `knots_u`, `knots_v` (flat,
      clamped), homogeneous poles `poles` (n_u, n_v, 4) (a curve's in [:, 0]), `vecs` (5, 3)
      (axis origin, axis or extrusion direction, a line's direction or a conic's x, a conic's
-     y, the line's or conic's origin), `reals` (conic radii, u and v periods,
-     0 where not periodic, and the start of each period); then (u, v) (k, 2) or points (k, 3) mm with guesses (k, 2).
+     y, the line's or conic's origin), `reals` (conic radii, u and v periods, 0 where not
+     periodic, and the start of each period); then (u, v) (k, 2), or points (k, 3) mm with
+     (u, v) guesses (k, 2).
 Out: (k, 6, 3): S, Su, Sv, Suu, Suv, Svv; or distances (k,) mm, feet (k, 2), converged (k,).
 Units: mm, the surface's own parameters (OCCT's parametrisation).
 
-Why compiled (numba): measured on the samples and five corpus files, 1.0M sample points on
-233 B-spline faces: OCCT per point from Python 17 s; the same de Boor vectorised in numpy
-50 s (a Newton iteration over k points costs some 60 array passes, and faces are small);
-compiled, under 1 s. `cache=True` keeps the compiled code beside this file, so a worker pays
-the compilation once per installation, not per run.
+Why compiled (numba): measured on the samples and five corpus files, 1.0 M sample points on
+233 B-spline faces, OCCT's projector called per point from Python took 17 s and the same de
+Boor vectorised in numpy 50 s (a Newton iteration over k points costs some 60 array passes,
+and most faces are small); over the whole corpus's 455 k measuring samples this kernel is
+6.6x faster than OCCT per point (bench/geometry.py). `cache=True` keeps the compiled code
+beside this file, so a worker pays the compilation (about 10 s) once per installation.
 """
 
 from __future__ import annotations
