@@ -176,6 +176,10 @@ def convert_scene(source, settings, *, read: ReadModel | None = None):
     Raises `PrepError` for bad data. `read`: `read_model(source, settings)` when the
     caller has it already (its time still counts in the report)."""
     load_stages()
+    from prep.kernel.geometry import forget_evaluators
+
+    # A reused worker must not keep the last file's faces (and their meshes) alive.
+    forget_evaluators()
     t0 = time.perf_counter()
     if read is None:
         read = read_model(source, settings)

@@ -178,6 +178,11 @@ def cached_evaluator(face) -> SurfaceEvaluator | None:
     return ev
 
 
+def forget_evaluators() -> None:
+    """Empty the cache: each entry keeps its face, and so the face's triangulation, alive."""
+    _CACHE.clear()
+
+
 def evaluator(face) -> SurfaceEvaluator | None:
     """The bulk evaluator of a face's surface (with the face's location, the frame of its
     triangulation), or None for a face without a surface or of a kind not covered."""
