@@ -60,10 +60,13 @@ class ConfigError(PrepError):
 
 def batch_exit_code(report: dict) -> int:
     """The exit code of a finished batch from its report (report.json's content): failed
-    or skipped inputs first (1), then files beside the outputs that could not be written
+    or skipped inputs, or a merged scene that failed, first (1), then files beside the outputs that could not be written
     (3), else 0. Counted from the entries, so that an edited report's totals cannot hide
     a failed one."""
     if any(not isinstance(p, dict) or p.get("status") != "ok" for p in report.get("parts") or []):
+        return EXIT_PART_FAILED
+    merged = report.get("scene")
+    if merged is not None and (not isinstance(merged, dict) or merged.get("status") != "ok"):
         return EXIT_PART_FAILED
     if report.get("write_errors"):
         return EXIT_WRITE_FAILED

@@ -152,6 +152,8 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
         scene, report = convert_scene(source, settings, read=read)
         report = write_output(scene, report, output, settings.output.gltf_format,
                               report_3d=settings.output.report_3d)
+        if settings.scene.merge:  # the batch's merged scene reads it (merge_file)
+            save_scene_data(scene, output)
         report = dataclasses.replace(report, seconds=time.perf_counter() - t0)
         return dict(report.to_dict(), resolved_key=resolved)
     except PrepError as err:
@@ -168,6 +170,141 @@ def convert_file(source: str, output: str, settings, hint: dict | None = None) -
                      f"(at {os.path.basename(last_frame.filename)}:{last_frame.lineno})").replace("\n", " ")
     return FailedFile(source=source, error=error, material=settings.materials.material,
                       seconds=time.perf_counter() - t0, partial=PartialRecord.of(partial)).to_dict()
+
+
+def run_task(source: str, output: str, settings, hint: dict | None = None, inputs=None) -> dict:
+    """What a batch worker runs: `convert_file`, or, given `inputs` ((source, output) of
+    each converted file), `merge_file` writing the merged scene to `output`."""
+    if inputs is not None:
+        return merge_file(output, settings, inputs)
+    return convert_file(source, output, settings, hint)
+
+
+def scene_data_path(output) -> str:
+    """Where a file converted for a merged scene keeps its `Scene` (OUT/.prep-cache/
+    <output name>.scene.pickle): the merge reads the parts from it, not from the glTF,
+    which has lost their B-rep faces and tolerances."""
+    from pathlib import Path
+
+    out = Path(output)
+    return str(out.parent / ".prep-cache" / (out.name + ".scene.pickle"))
+
+
+def save_scene_data(scene, output) -> None:
+    """Write `scene` for `merge_file` (atomically; a pickle: a private cache file of
+    this OUT, written and read by the same prep version, never shared)."""
+    import pickle
+    from pathlib import Path
+
+    from prep.atomic import write_atomically
+
+    path = Path(scene_data_path(output))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomically(path, [pickle.dumps(scene, protocol=pickle.HIGHEST_PROTOCOL)], what="scene data")
+
+
+def load_scene_data(output):
+    """The `Scene` `save_scene_data` wrote for `output`; PrepError where it is missing or
+    unreadable."""
+    import pickle
+
+    path = scene_data_path(output)
+    try:
+        with open(path, "rb") as fh:
+            scene = pickle.load(fh)
+    except (OSError, EOFError, pickle.UnpicklingError, AttributeError, ImportError) as err:
+        raise PrepError(f"the scene data of {output} cannot be read ({type(err).__name__}: {err}); "
+                        "run again with --force", path=path) from None
+    from prep.mesh.part import Scene
+
+    if not isinstance(scene, Scene):
+        raise PrepError(f"the scene data of {output} is not a scene; run again with --force", path=path)
+    return scene
+
+
+def merge_scenes(scenes: list, labels: list[str]):
+    """One `Scene` of several files' scenes: a root node per file (named by `labels`)
+    holding its roots at their own coordinates (the files of one product share its
+    frame), the parts and materials of all (materials that are equal shared), each part's
+    extras, levels and sidedness carried."""
+    from prep.mesh.part import Node, Scene
+
+    nodes, roots, parts, extras, lods, sides, materials = [], [], [], [], [], [], []
+    provenance = []
+    for sc, label in zip(scenes, labels):
+        remap = []
+        for m in sc.materials:
+            if m not in materials:
+                materials.append(m)
+            remap.append(materials.index(m))
+        remap = np.asarray(remap, dtype=np.int32)
+
+        def own(p):
+            if p.face_material is None or not len(remap):
+                return p
+            return dataclasses.replace(p, face_material=remap[np.asarray(p.face_material)])
+
+        base_part = len(parts)
+        parts += [own(p) for p in sc.parts]
+        extras += list(sc.part_extras) or [{}] * len(sc.parts)
+        lods += [tuple((own(level), cov) for level, cov in levels) for levels in sc.part_lods] \
+            if sc.part_lods else [()] * len(sc.parts)
+        sides += list(sc.double_sided) or [False] * len(sc.parts)
+        root = len(nodes)
+        base = root + 1
+        nodes.append(Node(name=label, matrix=np.eye(4), children=tuple(base + r for r in sc.roots)))
+        roots.append(root)
+        nodes += [dataclasses.replace(nd, children=tuple(base + c for c in nd.children),
+                                      part=None if nd.part is None else base_part + nd.part) for nd in sc.nodes]
+        provenance.append(sc.extras)
+    first = scenes[0]
+    extras_doc = {"prep_version": __version__, "merged": provenance}
+    return Scene("scene", tuple(nodes), tuple(roots), tuple(parts), "mm", extras_doc, materials=tuple(materials),
+                 part_extras=tuple(extras), mm_per_repeat=first.mm_per_repeat, up_axis=first.up_axis,
+                 part_lods=tuple(lods) if any(lods) else (), double_sided=tuple(sides),
+                 deviation_attribute=first.deviation_attribute)
+
+
+def merge_file(output: str, settings, inputs) -> dict:
+    """Merge the scenes of the converted files `inputs` ((source, output) pairs, whose
+    scene data `convert_file` kept) into one, run the scene stage over it and write it to
+    `output`; returns the report's `MergedScene` as a dict (status "failed" and the
+    one-line error for bad data, never raising for it)."""
+    from prep.report.records import ByteCounts, MergedScene
+
+    t0 = time.perf_counter()
+    sources = tuple(src for src, _ in inputs)
+    try:
+        if not inputs:
+            raise PrepError("no file was converted, so there is no scene to merge")
+        scenes = [load_scene_data(out) for _, out in inputs]
+        from pathlib import Path
+
+        merged = merge_scenes(scenes, [Path(src).stem for src in sources])
+        record = None
+        from prep.scene import stage
+
+        if stage.active(settings.scene):
+            tolerances = [float((e.get("prep") or {}).get("tolerance_mm", math.inf)) if e else math.inf
+                          for e in merged.part_extras]
+            merged, record = stage.run(merged, settings, tolerances, lods=settings.output.lods)
+        from prep.gltf.write import write_scene
+
+        sizes = write_scene(merged, output, fmt=settings.output.gltf_format)
+        placed = [n.part for n in merged.nodes if n.part is not None]
+        triangles = sum(merged.parts[k].n_triangles for k in set(placed))
+        drawn = sum(merged.parts[k].n_triangles for k in placed)
+        return MergedScene(output=output, sources=sources, triangles=int(triangles), triangles_drawn=int(drawn),
+                           bytes=ByteCounts(**sizes), scene=record, seconds=time.perf_counter() - t0).to_dict()
+    except PrepError as err:
+        error = str(err) if err.path else f"{output}: {err}"
+    except MemoryError:
+        error = f"{output}: out of memory merging the scene" + limit_note(settings)
+    except Exception as err:  # a bug: report it, keep the files' outputs and the report
+        last_frame = traceback.extract_tb(err.__traceback__)[-1]
+        error = (f"{output}: internal error {type(err).__name__}: {err} "
+                 f"(at {os.path.basename(last_frame.filename)}:{last_frame.lineno})").replace("\n", " ")
+    return MergedScene(status="failed", error=error, sources=sources, seconds=time.perf_counter() - t0).to_dict()
 
 
 def convert_scene(source, settings, *, read: ReadModel | None = None):
@@ -251,16 +388,34 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
     parts, records, extras, lods = [], [], [], []
     materials: tuple = ()
     t_mesh, t_measure, t_weld, t_uv, t_lod = mesh_seconds, 0.0, 0.0, uv_seconds, 0.0
-    for k, m in enumerate(meshed):
+    for m in meshed:
         index, materials = material_index(m.presets, materials)
-        part = dataclasses.replace(m.part, face_material=index)
+        parts.append(dataclasses.replace(m.part, face_material=index))
+    nodes, roots = model.nodes, model.roots
+    scene_record, t_scene = None, 0.0
+    if run_scene_stage(settings):
+        from prep.scene import stage
+
+        t_s = time.perf_counter()
+        staged, scene_record = stage.run(
+            Scene(source, nodes, roots, tuple(parts), materials=materials), settings,
+            [m.mesh.tolerance_mm for m in meshed])
+        parts, nodes, roots = list(staged.parts), staged.nodes, staged.roots
+        t_scene = time.perf_counter() - t_s
+    placed = ({n.part for n in nodes if n.part is not None} if scene_record is not None
+              else set(range(len(parts))))
+    for k, m in enumerate(meshed):
+        part = parts[k]
         t_l = time.perf_counter()
-        levels, level_records = lod_levels(part, settings.output.lods)
+        # No levels for a part nothing places any more, nor for a tiny part already at its
+        # coarsest.
+        tiny = scene_record is not None and scene_record.parts[k].tiny is not None
+        levels, level_records = lod_levels(part, settings.output.lods) if k in placed and not tiny else ((), ())
         t_lod += time.perf_counter() - t_l
         lods.append(tuple((level, r.screen_coverage) for level, r in zip(levels, level_records)))
-        rec = MeshRecord.of(name=m.name, triangles=part.n_triangles, mesh=m.mesh, healing=m.healing, uv=m.uv,
+        rec = MeshRecord.of(name=m.name, triangles=m.part.n_triangles, mesh=m.mesh, healing=m.healing, uv=m.uv,
                             materials=tuple(sorted({p.name for p in m.presets})), lods=level_records,
-                            instances=read.instances[k], worst_deviation_at_mm=worst_centroid_mm(part))
+                            instances=read.instances[k], worst_deviation_at_mm=worst_centroid_mm(m.part))
         extras.append({"prep": {"part": k, "source": os.path.basename(source),
                                 "tolerance_mm": rec.tolerance_mm,
                                 "max_deviation_mm": rec.max_deviation_mm,
@@ -270,7 +425,6 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
         t_measure += m.mesh.seconds_measure + m.healing.remeasure_seconds
         t_weld += m.healing.weld_seconds
         t_uv += m.uv.seconds
-        parts.append(part)
         records.append(rec)
     tolerance = min((r.tolerance_mm for r in records), default=None)
     worst_max = max((r.max_deviation_mm for r in records), default=0.0)
@@ -286,21 +440,40 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
         "chord_tolerance_rel": settings.tessellation.chord_tolerance_rel,
         "materials": names,
     }
-    scene = Scene(source, model.nodes, model.roots, tuple(parts), model.unit, provenance,
+    scene = Scene(source, nodes, roots, tuple(parts), model.unit, provenance,
                   materials=materials, part_extras=tuple(extras),
                   mm_per_repeat=settings.uv.mm_per_repeat, up_axis=settings.output.up_axis,
                   part_lods=tuple(lods) if any(lods) else (),
                   # Open surfaces show their back; closed solids never do (culling).
                   double_sided=tuple(r.open_edges > 0 for r in records),
-                  deviation_attribute=settings.delivery.deviation_attribute)
+                  deviation_attribute=settings.delivery.deviation_attribute,
+                  **_gpu_instancing(settings, scene_record))
     stages = StageSeconds(read=read.seconds, sew=sew_seconds, mesh=t_mesh, measure=t_measure, weld=t_weld,
-                          uv=t_uv, lod=t_lod)
+                          uv=t_uv, lod=t_lod, scene=t_scene)
     report = FileReport.of(source=source, material=settings.materials.material, format=model.format,
                            unit=model.unit, meshes=tuple(records),
                            file_edge_tolerance_mm=model.max_edge_tolerance_mm, materials=names,
                            seconds_by_stage=stages, partial=model.partial,
-                           seconds=read.seconds + sew_seconds + t_mesh + t_measure + t_weld + t_uv + t_lod)
+                           seconds=read.seconds + sew_seconds + t_mesh + t_measure + t_weld + t_uv + t_lod + t_scene)
+    if scene_record is not None:
+        report = dataclasses.replace(report, scene=scene_record, triangles=scene_record.triangles_after,
+                                     triangles_drawn=scene_record.triangles_drawn_after)
     return scene, report
+
+
+def run_scene_stage(settings) -> bool:
+    """Whether a file's conversion runs the scene stage: when it has work, and the batch
+    does not merge the files into one scene (then `merge_scenes` runs it over all)."""
+    from prep.scene.stage import active
+
+    return active(settings.scene) and not settings.scene.merge
+
+
+def _gpu_instancing(settings, record) -> dict:
+    """The Scene field for EXT_mesh_gpu_instancing, where the stage ran and asks for it."""
+    if record is None or not settings.scene.gpu_instancing_min:
+        return {}
+    return {"gpu_instancing_min": int(settings.scene.gpu_instancing_min)}
 
 
 def write_output(scene, report, output: str, fmt: str, *, report_3d: bool = False):

@@ -1,12 +1,14 @@
 """Regenerate prep's committed sample CAD files.
 
 In:  nothing; every shape is built here with cadquery/OCP, no randomness, no input files.
-Out: OUTDIR/rim.step, body_panel.step, wheel_assembly.step, patches.igs
+Out: OUTDIR/rim.step, body_panel.step, wheel_assembly.step, patches.igs, gearbox.step
      (usage: make_samples.py [OUTDIR]; default OUTDIR is this script's folder).
-Units: geometry is modelled in mm. rim.step and body_panel.step are written in mm,
-wheel_assembly.step in metres and patches.igs in inches, so that readers must convert.
-Output is byte-identical between runs: header dates and author are pinned and OCCT's
-run-dependent order of colour blocks is canonicalised.
+     For tests, `gearbox_parts()` returns the gearbox's named shapes and
+     `write_gearbox_parts(folder)` writes each as a single-part STEP file of its own.
+Units: geometry is modelled in mm. rim.step, body_panel.step and gearbox.step are written
+in mm, wheel_assembly.step in metres and patches.igs in inches, so that readers must convert.
+Output is byte-identical between runs: header dates and author are pinned, and OCCT's
+run-dependent order of colour blocks and its process-wide assembly usage ids are canonicalised.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from OCP.BRepBuilderAPI import (
     BRepBuilderAPI_MakeFace,
     BRepBuilderAPI_MakeWire,
     BRepBuilderAPI_Sewing,
+    BRepBuilderAPI_Transform,
 )
 from OCP.BRepCheck import BRepCheck_Analyzer
 from OCP.BRepLib import BRepLib
@@ -56,6 +59,10 @@ HERE = Path(__file__).resolve().parent
 RED = (0.50, 0.02, 0.03)
 SILVER = (0.80, 0.80, 0.82)
 TYRE_BLACK = (0.04, 0.04, 0.045)
+HOUSING_GREY = (0.30, 0.31, 0.33)
+GEAR_COLORS = ((0.80, 0.35, 0.02), (0.04, 0.25, 0.70), (0.06, 0.50, 0.10))  # orange, blue, green
+SHAFT_COLORS = ((0.75, 0.62, 0.04), (0.40, 0.08, 0.55), (0.03, 0.45, 0.45))  # yellow, violet, teal
+BOLT_STEEL = (0.12, 0.12, 0.13)
 
 # Pinned so that regenerated files diff cleanly against the committed ones.
 STEP_STAMP = "2025-01-01T00:00:00"
@@ -261,6 +268,140 @@ def _rounded_corner_face(surf, box, corner, r) -> TopoDS_Shape:
     return _check(fix.Face(), "trimmed quilt face")
 
 
+# ----------------------------------------------------------------- gearbox
+# A closed casing with gears and shafts sealed inside (nothing of them visible) and 8
+# identical bolts outside, each its own solid turned by its own angle: a case for hidden-part
+# removal and for finding instances that the file does not declare. Casing in the box
+# x -150..150, y -100..100, z 0..160; gear axes along Y, in the plane z = 80.
+
+HOUSING_SIZE = (300.0, 200.0, 160.0)
+HOUSING_WALL = 10.0
+GEAR_MODULE = 4.0
+GEAR_WIDTH = 24.0
+SHAFT_RADIUS = 10.0
+# The void is 180 deep in Y. Lengths differ so that the bolts are the only congruent parts.
+SHAFT_LENGTHS = (150.0, 140.0, 130.0)
+BORE_RADIUS = 10.5  # clearance, so that no two parts touch
+AXIS_Z = 80.0
+# (teeth, x of the axis, angle in the XZ plane from +X toward +Z at which a tooth points).
+# Each tooth faces the neighbour's gap; centre distances are the pitch radii plus 1.5 mm,
+# which keeps the straight-flanked teeth 0.6 mm apart (at +0.5 they come within 0.01 mm).
+GEARS = (
+    (18, -85.5, 0.0),
+    (24, 0.0, math.pi + math.pi / 24),
+    (16, 81.5, math.pi),
+)
+BOLT_ACROSS_FLATS = 16.0
+BOLT_HEAD = 6.4
+BOLT_SHANK_RADIUS = 5.0
+BOLT_SHANK = 8.0  # shorter than the wall: the shank ends in the wall, not in the void
+# Turn of each bolt about its own axis, in degrees: no two alike modulo the hexagon's 60.
+BOLT_TURNS = (7.0, 23.0, 41.0, 58.0, 77.0, 94.0, 113.0, 131.0)
+# The gears' 232 planar side faces would carry two pcurves per edge: 1.3 MB of file instead
+# of 0.54 MB. Planes need none, and OCCT's reader rebuilds those of the cylinders.
+GEARBOX_PCURVES = False
+
+
+def _rotation(axis: gp_Dir, degrees: float) -> gp_Trsf:
+    trsf = gp_Trsf()
+    trsf.SetRotation(gp_Ax1(gp_Pnt(0, 0, 0), axis), math.radians(degrees))
+    return trsf
+
+
+def _translation(x: float, y: float, z: float) -> gp_Trsf:
+    trsf = gp_Trsf()
+    trsf.SetTranslation(gp_Vec(x, y, z))
+    return trsf
+
+
+def _moved(shape: TopoDS_Shape, trsf: gp_Trsf, what: str) -> TopoDS_Shape:
+    # copy=True bakes the placement into new geometry: no TopLoc_Location is left for a
+    # writer to turn into a STEP placement, so each part is a product of its own.
+    return _check(BRepBuilderAPI_Transform(shape, trsf, True).Shape(), what)
+
+
+def housing_solid() -> TopoDS_Shape:
+    """The casing in place: one solid of two shells, the outer skin and the sealed void."""
+    dx, dy, dz = HOUSING_SIZE
+    w = HOUSING_WALL
+    outer = cq.Workplane().box(dx, dy, dz, centered=(True, True, False)).edges("|Z").fillet(15)
+    # The void's vertical edges are rounded too (15 - 10) so that the wall is 10 mm all round.
+    void = (cq.Workplane().box(dx - 2 * w, dy - 2 * w, dz - 2 * w, centered=(True, True, False))
+            .translate((0, 0, w)).edges("|Z").fillet(15 - w))
+    solids = outer.cut(void).solids().vals()
+    if len(solids) != 1:
+        raise RuntimeError(f"housing: expected one solid, got {len(solids)}")
+    return _check(solids[0].wrapped, "housing")
+
+
+def gear_solid(teeth: int, phase: float = 0.0) -> TopoDS_Shape:
+    """Spur gear in its own frame: axis +Z, z = 0 .. GEAR_WIDTH, a tooth at angle `phase`.
+
+    Trapezoid teeth (straight flanks at 20 degrees, as a rack's) on a polygonal root: every
+    side face is a plane, which keeps the mesh small.
+    """
+    m = GEAR_MODULE
+    r = m * teeth / 2
+    tip, root = r + m, r - 1.25 * m
+    slope = math.tan(math.radians(20))
+    thick = math.pi * m / 2 - 0.4  # at the pitch circle, less 0.4 mm of backlash
+    half = {tip: (thick - 2 * m * slope) / 2 / tip, root: (thick + 2.5 * m * slope) / 2 / root}
+    pts = []
+    for k in range(teeth):
+        c = phase + 2 * math.pi * k / teeth
+        for rad, sign in ((root, -1), (tip, -1), (tip, 1), (root, 1)):
+            a = c + sign * half[rad]
+            pts.append((rad * math.cos(a), rad * math.sin(a)))
+    gear = cq.Workplane().polyline(pts).close().circle(BORE_RADIUS).extrude(GEAR_WIDTH)
+    return _check(gear.val().wrapped, f"gear {teeth}")
+
+
+def bolt_solid() -> TopoDS_Shape:
+    """Hex-head bolt in its own frame: axis +Z, head z = 0 .. BOLT_HEAD, shank below z = 0.
+
+    No chamfer on the head: the cone splits into 6 faces and 12 hyperbolic edges per bolt,
+    70 kB of the file for 8 bolts.
+    """
+    head = cq.Workplane().polygon(6, 2 * BOLT_ACROSS_FLATS / math.sqrt(3)).extrude(BOLT_HEAD).val()
+    shank = cq.Solid.makeCylinder(BOLT_SHANK_RADIUS, BOLT_SHANK, cq.Vector(0, 0, -BOLT_SHANK))
+    solids = head.fuse(shank).clean().Solids()
+    if len(solids) != 1:
+        raise RuntimeError(f"bolt: expected one solid, got {len(solids)}")
+    return _check(solids[0].wrapped, "bolt")
+
+
+def _bolt_places() -> list[gp_Trsf]:
+    """Bolt frame -> housing frame: 4 upright on the top face, 4 on the front face (y = -100)
+    pointing -Y; each first turned about its own axis by its BOLT_TURNS angle."""
+    dx, dy, dz = HOUSING_SIZE
+    top = [(-115, -65), (115, -65), (115, 65), (-115, 65)]
+    front = [(-110, 40), (110, 40), (110, 120), (-110, 120)]
+    places = [_translation(x, y, dz) for x, y in top]
+    tilt = _rotation(gp_Dir(1, 0, 0), 90)  # +Z to -Y
+    places += [_translation(x, -dy / 2, z).Multiplied(tilt) for x, z in front]
+    # Multiplied(b) applies b first: the turn about the bolt's own axis comes first.
+    return [p.Multiplied(_rotation(gp_Dir(0, 0, 1), turn)) for p, turn in zip(places, BOLT_TURNS)]
+
+
+def gearbox_parts() -> list[tuple[str, TopoDS_Shape, tuple[float, float, float]]]:
+    """(name, solid in its final place in mm, linear RGB) of every part of the gearbox."""
+    parts = [("housing", housing_solid(), HOUSING_GREY)]
+    axis_to_y = _rotation(gp_Dir(1, 0, 0), -90)  # +Z to +Y
+    for i, (teeth, x, angle) in enumerate(GEARS):
+        # Under axis_to_y a local angle t lands at -t in the XZ plane, hence -angle.
+        gear = gear_solid(teeth, -angle)
+        place = _translation(x, -GEAR_WIDTH / 2, AXIS_Z).Multiplied(axis_to_y)
+        parts.append((f"gear_{i + 1}", _moved(gear, place, f"gear_{i + 1}"), GEAR_COLORS[i]))
+    for i, ((_, x, _), length) in enumerate(zip(GEARS, SHAFT_LENGTHS)):
+        shaft = cq.Solid.makeCylinder(SHAFT_RADIUS, length).wrapped
+        place = _translation(x, -length / 2, AXIS_Z).Multiplied(axis_to_y)
+        parts.append((f"shaft_{i + 1}", _moved(shaft, place, f"shaft_{i + 1}"), SHAFT_COLORS[i]))
+    bolt = bolt_solid()
+    for i, place in enumerate(_bolt_places()):
+        parts.append((f"bolt_{i + 1}", _moved(bolt, place, f"bolt_{i + 1}"), BOLT_STEEL))
+    return parts
+
+
 # ------------------------------------------------------------------ writing
 
 def _new_doc() -> tuple[TDocStd_Document, XCAFDoc_ShapeTool]:
@@ -289,14 +430,15 @@ def _set_static(name: str, value) -> None:
         raise RuntimeError(f"Interface_Static {name!r} = {value!r} was not accepted")
 
 
-def _write_step(doc: TDocStd_Document, path: Path, unit: str) -> None:
+def _write_step(doc: TDocStd_Document, path: Path, unit: str, pcurves: bool = True) -> None:
     writer = STEPCAFControl_Writer()  # also registers the write.step.* statics
     writer.SetColorMode(True)
     writer.SetNameMode(True)
     # Transfer() reads the statics, so set them right before it.
     _set_static("write.step.unit", unit)  # unit written to the file; shapes stay in mm
     _set_static("write.step.schema", "AP214IS")
-    _set_static("write.surfacecurve.mode", 1)  # keep pcurves, as CAD systems do
+    # Keep pcurves, as most CAD systems do; `pcurves=False` writes 3D edges only, as some do.
+    _set_static("write.surfacecurve.mode", 1 if pcurves else 0)
     try:
         if not writer.Transfer(doc, STEPControl_StepModelType.STEPControl_AsIs):
             raise RuntimeError(f"{path.name}: STEP transfer failed")
@@ -304,6 +446,7 @@ def _write_step(doc: TDocStd_Document, path: Path, unit: str) -> None:
             raise RuntimeError(f"{path.name}: STEP write failed")
     finally:
         _set_static("write.step.unit", "MM")  # statics are process-wide
+        _set_static("write.surfacecurve.mode", 1)
     text = path.read_text(encoding="ascii")
     path.write_text(_canonical_step(text), encoding="ascii", newline="\n")
 
@@ -313,16 +456,25 @@ _REF = re.compile(r"#(\d+)")
 
 
 def _canonical_step(text: str) -> str:
-    """Pin the header time stamp and the order of the colour blocks.
+    """Pin the header time stamp, the assembly usages' ids and the order of the colour blocks.
+
+    OCCT numbers NEXT_ASSEMBLY_USAGE_OCCURRENCE ids with a counter that lives as long as the
+    process, so an assembly's ids depend on what was written before it; they are renumbered
+    from 1 in file order.
 
     OCCT appends one MECHANICAL_DESIGN_GEOMETRIC_PRESENTATION_REPRESENTATION block per
     coloured prototype by iterating a map hashed on shape addresses, so the block order
     changes between runs. The blocks are the file's tail and nothing refers to them; sort
-    them by the (stable) ids of the shape items they style and renumber the tail.
+    them by the (stable) ids of the shape items they style and renumber the tail. An entity
+    that several blocks share (one COLOUR_RGB for all parts of one colour) was written with
+    whichever of them came first; it moves after the blocks, in order of first use.
     """
     text, n = re.subn(r"'\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d'", f"'{STEP_STAMP}'", text, count=1)
     if n != 1:
         raise RuntimeError("no time stamp in the STEP header")
+    usage = iter(range(1, text.count("NEXT_ASSEMBLY_USAGE_OCCURRENCE(") + 1))
+    text = re.sub(r"NEXT_ASSEMBLY_USAGE_OCCURRENCE\('\d+'",
+                  lambda m: f"NEXT_ASSEMBLY_USAGE_OCCURRENCE('{next(usage)}'", text)
     mdgpr = text.find("MECHANICAL_DESIGN_GEOMETRIC_PRESENTATION_REPRESENTATION(")
     if mdgpr < 0:
         return text
@@ -348,10 +500,25 @@ def _canonical_step(text: str) -> str:
             raise RuntimeError("STEP tail does not start with a presentation block")
         blocks[-1].append((eid, body))
 
+    home = {eid: k for k, block in enumerate(blocks) for eid, _ in block}
+    users: dict[int, set[int]] = {}
+    for k, block in enumerate(blocks):
+        for _, body in block:
+            for r in _REF.findall(body):
+                if int(r) in tail_ids:
+                    users.setdefault(int(r), set()).add(k)
+    shared = {eid for eid, ks in users.items() if ks != {home[eid]}}
+    bodies = dict(entities)
+    if any(int(r) in tail_ids for eid in shared for r in _REF.findall(bodies[eid])):
+        raise RuntimeError("a shared STEP colour entity refers to others; cannot reorder safely")
+    blocks = [[e for e in block if e[0] not in shared] for block in blocks]
+
     def key(block):
         return sorted({int(r) for _, b in block for r in _REF.findall(b)} - tail_ids)
 
     ordered = [e for block in sorted(blocks, key=key) for e in block]
+    first_use = [int(r) for _, body in ordered for r in _REF.findall(body) if int(r) in shared]
+    ordered += [(eid, bodies[eid]) for eid in dict.fromkeys(first_use)]
     new_id = {old: ids[0] + k for k, (old, _) in enumerate(ordered)}
 
     def renumber(body: str) -> str:
@@ -420,6 +587,38 @@ def write_wheel_assembly(outdir: Path) -> Path:
     return path
 
 
+def write_gearbox(outdir: Path) -> Path:
+    """gearbox.step: assembly `gearbox`, one PRODUCT per part, every placement the identity."""
+    doc, tool = _new_doc()
+    root = tool.NewShape()
+    _name(root, "gearbox")
+    for name, shape, rgb in gearbox_parts():
+        label = tool.AddShape(shape, False)
+        _name(label, name)
+        _color(doc, label, rgb)
+        _name(tool.AddComponent(root, label, TopLoc_Location()), name)
+    tool.UpdateAssemblies()
+    path = outdir / "gearbox.step"
+    _write_step(doc, path, "MM", pcurves=GEARBOX_PCURVES)
+    return path
+
+
+def write_gearbox_parts(folder: Path) -> list[Path]:
+    """FOLDER/<name>.step for every gearbox part: one named, coloured solid per file, in mm,
+    in its place in the gearbox (a directory of parts that merges into the assembly)."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, shape, rgb in gearbox_parts():
+        doc, tool = _new_doc()
+        label = tool.AddShape(shape, False)
+        _name(label, name)
+        _color(doc, label, rgb)
+        paths.append(folder / f"{name}.step")
+        _write_step(doc, paths[-1], "MM", pcurves=GEARBOX_PCURVES)
+    return paths
+
+
 def write_patches(outdir: Path) -> Path:
     writer = IGESControl_Writer("IN", 0)  # 0 = Faces: each face an IGES 144, no topology
     _set_static("write.iges.unit", "INCH")  # the enum spells it INCH; the constructor took "IN"
@@ -450,7 +649,7 @@ def main(argv: list[str]) -> int:
     outdir = Path(argv[1]) if len(argv) > 1 else HERE
     outdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    for write in (write_rim, write_body_panel, write_wheel_assembly, write_patches):
+    for write in (write_rim, write_body_panel, write_wheel_assembly, write_patches, write_gearbox):
         t = time.perf_counter()
         path = write(outdir)
         print(f"{path}  {path.stat().st_size / 1000:7.1f} kB  {time.perf_counter() - t:5.2f} s")

@@ -3,7 +3,7 @@
 In:  the committed sample_cad/ files, the shared corpus beside the checkout
      (../shared/cad_corpus, optional) and the Khronos glTF validator (<repo>/.tools, installed
      on first use when node is present).
-Out: paths (REPO, SAMPLES, CORPUS and the four samples) and `corpus_missing`; the session
+Out: paths (REPO, SAMPLES, CORPUS and the samples) and `corpus_missing`; the session
      `validator` fixture and `assert_valid`; GLB reading (`read_glb`, `node_matrix`) and
      `read_report`; the samples read and meshed once per session (`sample_model`,
      `sample_mesh`); `proto_from_file` / `step_proto` for a fresh prototype to mesh;
@@ -46,6 +46,17 @@ def corpus_missing() -> str | None:
     if CORPUS.is_dir():
         return None
     return "../shared/cad_corpus not found: corpus tests need the shared data beside the checkout"
+
+
+def make_samples_module():
+    """sample_cad/make_samples.py as a module (its builders: `gearbox_parts`,
+    `write_gearbox_parts`, ...)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_samples", REPO / "sample_cad" / "make_samples.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture(scope="session")

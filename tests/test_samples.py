@@ -3,7 +3,8 @@
 Every file is read back with OCP directly (not through prep), so a failure here means the
 sample itself is wrong, not the pipeline. Lengths are asserted in mm, the OCCT session
 unit: wheel_assembly.step is written in metres and patches.igs in inches, so sizes that
-come back right prove the readers converted.
+come back right prove the readers converted. gearbox.step is also checked against the
+single-part files that make_samples.write_gearbox_parts writes.
 """
 
 from __future__ import annotations
@@ -15,17 +16,20 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import SAMPLES
+from conftest import SAMPLES, make_samples_module
 from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve, BRepAdaptor_Curve2d, BRepAdaptor_Surface
 from OCP.BRepBndLib import BRepBndLib
 from OCP.BRepCheck import BRepCheck_Analyzer
+from OCP.BRepClass3d import BRepClass3d, BRepClass3d_SolidClassifier
+from OCP.BRepGProp import BRepGProp
 from OCP.BRepLProp import BRepLProp_SLProps
 from OCP.Bnd import Bnd_Box
 from OCP.gp import gp_Pnt
-from OCP.GeomAbs import GeomAbs_BSplineSurface
+from OCP.GeomAbs import GeomAbs_BSplineSurface, GeomAbs_Plane
 from OCP.GeomLib import GeomLib_IsPlanarSurface
 from OCP.IFSelect import IFSelect_ReturnStatus
+from OCP.GProp import GProp_GProps
 from OCP.IGESControl import IGESControl_Reader
 from OCP.Interface import Interface_Static
 from OCP.Quantity import Quantity_Color
@@ -35,7 +39,7 @@ from OCP.TCollection import TCollection_ExtendedString
 from OCP.TDataStd import TDataStd_Name
 from OCP.TDF import TDF_Label, TDF_LabelSequence
 from OCP.TDocStd import TDocStd_Document
-from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_SHELL, TopAbs_SOLID
+from OCP.TopAbs import TopAbs_EDGE, TopAbs_FACE, TopAbs_IN, TopAbs_OUT, TopAbs_SHELL, TopAbs_SOLID
 from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 from OCP.TopTools import TopTools_IndexedDataMapOfShapeListOfShape, TopTools_IndexedMapOfShape
@@ -49,12 +53,18 @@ from OCP.XCAFDoc import (
 )
 
 SCRIPT = SAMPLES / "make_samples.py"
-FILES = ("rim.step", "body_panel.step", "wheel_assembly.step", "patches.igs")
+FILES = ("rim.step", "body_panel.step", "wheel_assembly.step", "patches.igs", "gearbox.step")
 
 # Linear RGB written by make_samples.py (XCAF stores linear; STEP carries sRGB).
 RED = (0.50, 0.02, 0.03)
 SILVER = (0.80, 0.80, 0.82)
 TYRE_BLACK = (0.04, 0.04, 0.045)
+HOUSING_GREY = (0.30, 0.31, 0.33)
+BOLT_STEEL = (0.12, 0.12, 0.13)
+
+GEARBOX_PARTS = (["housing"] + [f"gear_{i}" for i in (1, 2, 3)] + [f"shaft_{i}" for i in (1, 2, 3)]
+                 + [f"bolt_{i}" for i in range(1, 9)])
+BOLT_TURNS_DEG = (7, 23, 41, 58, 77, 94, 113, 131)  # bolt_1 .. bolt_8, about their own axes
 
 DONE = IFSelect_ReturnStatus.IFSelect_RetDone
 
@@ -186,6 +196,27 @@ def assembly_doc():
 @pytest.fixture(scope="module")
 def patches():
     return read_iges(SAMPLES / "patches.igs")
+
+
+@pytest.fixture(scope="module")
+def gearbox():
+    """({name: (component label, prototype label, prototype shape)}, the document) of
+    gearbox.step; the document owns the labels, so it stays alive beside them."""
+    doc = read_step_doc(SAMPLES / "gearbox.step")
+    _, root, inst = _assembly(doc)
+    assert label_name(root) == "gearbox"
+    parts = {n: (c, p, XCAFDoc_ShapeTool.GetShape_s(p)) for n, (c, p) in inst.items()}
+    return parts, doc
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory):
+    """make_samples.py run once into a fresh folder."""
+    out = tmp_path_factory.mktemp("regenerated")
+    run = subprocess.run([sys.executable, str(SCRIPT), str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    return out
 
 
 # ---------------------------------------------------------------- files
@@ -464,6 +495,171 @@ def test_patches_written_in_inches_read_in_mm(patches):
     assert 10 < dz < 100
 
 
+# ---------------------------------------------------------------- gearbox
+
+def volume_area(shape: TopoDS_Shape) -> tuple[float, float]:
+    props = GProp_GProps()
+    BRepGProp.VolumeProperties_s(shape, props)
+    volume = props.Mass()
+    BRepGProp.SurfaceProperties_s(shape, props)
+    return volume, props.Mass()
+
+
+def _housing_shells(housing: TopoDS_Shape) -> tuple[TopoDS_Shape, TopoDS_Shape]:
+    """(outer skin, void skin) of the housing's one solid."""
+    solids = subshapes(housing, TopAbs_SOLID)
+    assert len(solids) == 1
+    shells = subshapes(solids[0], TopAbs_SHELL)
+    assert len(shells) == 2, "a closed casing is an outer shell and one void shell"
+    outer = BRepClass3d.OuterShell_s(TopoDS.Solid_s(solids[0]))
+    void = [s for s in shells if not s.IsSame(outer)]
+    assert len(void) == 1
+    return outer, void[0]
+
+
+def test_gearbox_one_product_per_part(gearbox):
+    parts, _ = gearbox
+    assert sorted(parts) == sorted(GEARBOX_PARTS)
+    assert len({p.Tag() for _, p, _ in parts.values()}) == len(GEARBOX_PARTS)
+    for name, (comp, proto, shape) in parts.items():
+        assert label_name(proto) == name
+        assert XCAFDoc_ShapeTool.IsSimpleShape_s(proto)
+        assert len(subshapes(shape, TopAbs_SOLID)) == 1, name
+        assert BRepCheck_Analyzer(shape).IsValid(), name
+        # The writer stores an identity placement per usage: geometry is in place already.
+        trsf = XCAFDoc_ShapeTool.GetLocation_s(comp).Transformation()
+        assert trsf.TranslationPart().Modulus() < 1e-9, name
+        m = trsf.HVectorialPart()
+        assert all(abs(m.Value(i, j) - (i == j)) < 1e-12
+                   for i in (1, 2, 3) for j in (1, 2, 3)), name
+
+
+def test_gearbox_colors(gearbox):
+    parts, _ = gearbox
+    color = {n: label_color(p) for n, (_, p, _) in parts.items()}
+    assert close_rgb(color["housing"], HOUSING_GREY)
+    assert all(close_rgb(color[f"bolt_{i}"], BOLT_STEEL) for i in range(1, 9))
+    # Gears and shafts: each its own colour, unlike the housing's and the bolts'.
+    palette = [color[n] for n in GEARBOX_PARTS if n.startswith(("gear_", "shaft_"))]
+    palette += [color["housing"], color["bolt_1"]]
+    assert len(palette) == 8
+    for k, a in enumerate(palette):
+        for b in palette[k + 1:]:
+            assert max(abs(x - y) for x, y in zip(a, b)) > 0.05, (a, b)
+
+
+def test_gearbox_file_facts():
+    text = (SAMPLES / "gearbox.step").read_text()
+    flat = re.sub(r"\s*\n\s*", "", text)
+    assert "SI_UNIT(.MILLI.,.METRE.)" in text
+    products = re.findall(r"=PRODUCT\('(\w+)',", flat.replace(" ", ""))
+    assert sorted(products) == sorted(["gearbox", *GEARBOX_PARTS])
+    # Written without pcurves (make_samples.GEARBOX_PCURVES): the reader rebuilds them.
+    assert "PCURVE(" not in text
+
+
+def test_gearbox_housing_closed_with_a_void(gearbox):
+    parts, _ = gearbox
+    housing = parts["housing"][2]
+    counts = edge_face_counts(housing)
+    assert counts and all(c == 2 for c in counts), "every edge on 2 faces"
+    outer, void = _housing_shells(housing)
+    assert bbox(outer) == pytest.approx((-150, -100, 0, 150, 100, 160), abs=1e-6)
+    assert bbox(void) == pytest.approx((-140, -90, 10, 140, 90, 150), abs=1e-6)
+    solid = subshapes(housing, TopAbs_SOLID)[0]
+    # The centre is in the void, so outside the solid; the walls are in it.
+    for point, state in (((0, 0, 80), TopAbs_OUT), ((0, 0, 155), TopAbs_IN),
+                         ((0, -95, 80), TopAbs_IN), ((0, 0, 165), TopAbs_OUT)):
+        assert BRepClass3d_SolidClassifier(solid, gp_Pnt(*point), 1e-7).State() == state, point
+    # The walls' volume: outer box less its 4 rounded corners (r 15), void likewise (r 5).
+    corners = (4 - math.pi) * (15 ** 2 * 160 - 5 ** 2 * 140)
+    walls = 300 * 200 * 160 - 280 * 180 * 140 - corners
+    assert volume_area(housing)[0] == pytest.approx(walls, rel=1e-9)
+
+
+def test_gearbox_gears_and_shafts_strictly_inside_the_void(gearbox):
+    parts, _ = gearbox
+    _, void = _housing_shells(parts["housing"][2])
+    vx0, vy0, vz0, vx1, vy1, vz1 = bbox(void)
+    inside = [n for n in GEARBOX_PARTS if n.startswith(("gear_", "shaft_"))]
+    assert len(inside) == 6
+    for name in inside:
+        x0, y0, z0, x1, y1, z1 = bbox(parts[name][2])
+        # 5 mm keeps them clear of the void's rounded vertical edges (r 5) too.
+        margin = min(x0 - vx0, y0 - vy0, z0 - vz0, vx1 - x1, vy1 - y1, vz1 - z1)
+        assert margin > 5, (name, margin)
+    for i in (1, 2, 3):  # each shaft runs through its gear's bore
+        gx0, gy0, gz0, gx1, gy1, gz1 = bbox(parts[f"gear_{i}"][2])
+        sx0, sy0, sz0, sx1, sy1, sz1 = bbox(parts[f"shaft_{i}"][2])
+        assert sy0 < gy0 and sy1 > gy1
+        assert (sx0 + sx1) / 2 == pytest.approx((gx0 + gx1) / 2, abs=1e-3)
+        assert (sz0 + sz1) / 2 == pytest.approx((gz0 + gz1) / 2, abs=1e-3)
+
+
+def _hex_turn_deg(bolt: TopoDS_Shape, axis: str) -> float:
+    """Turn of a bolt's hexagon about its own axis, mod 60 degrees (0: a corner on +X)."""
+    turns = []
+    for f in subshapes(bolt, TopAbs_FACE):
+        surf = BRepAdaptor_Surface(TopoDS.Face_s(f))
+        if surf.GetType() != GeomAbs_Plane:
+            continue
+        n = surf.Plane().Axis().Direction()
+        # The flats' normals are perpendicular to the axis; the bolt's own Y went to +Z on
+        # the side face.
+        along, u, v = ((n.Z(), n.X(), n.Y()) if axis == "z" else (n.Y(), n.X(), n.Z()))
+        if abs(along) < 1e-9:
+            turns.append((math.degrees(math.atan2(v, u)) - 30) % 60)
+    assert len(turns) == 6
+    assert max(turns) - min(turns) < 1e-6 or max(turns) - min(turns) > 60 - 1e-6
+    return turns[0]
+
+
+def test_gearbox_bolts_congruent_but_not_instanced(gearbox):
+    parts, _ = gearbox
+    bolts = [parts[f"bolt_{i}"][2] for i in range(1, 9)]
+    measures = [volume_area(b) for b in bolts]
+    v0, a0 = measures[0]
+    hexagon = math.sqrt(3) / 2 * 16 ** 2  # 16 mm across flats
+    assert v0 == pytest.approx(hexagon * 6.4 + math.pi * 5 ** 2 * 8)
+    for v, a in measures:
+        assert v == pytest.approx(v0, rel=1e-6) and a == pytest.approx(a0, rel=1e-6)
+    assert not any(a.IsPartner(b) for k, a in enumerate(bolts) for b in bolts[k + 1:]), \
+        "8 B-reps, not one shared"
+    # Heads on the housing's faces, shanks ending inside the 10 mm wall (not in the void).
+    for i, b in enumerate(bolts):
+        x0, y0, z0, x1, y1, z1 = bbox(b)
+        if i < 4:
+            assert (z0, z1) == pytest.approx((152, 166.4), abs=1e-6)
+        else:
+            assert (y0, y1) == pytest.approx((-106.4, -92), abs=1e-6)
+    turns = [_hex_turn_deg(b, "z" if i < 4 else "y") for i, b in enumerate(bolts)]
+    assert turns == pytest.approx([t % 60 for t in BOLT_TURNS_DEG], abs=1e-6)
+    # In the file: one PRODUCT per part, each used by one NAUO, none shared.
+    flat = re.sub(r"\s*\n\s*", "", (SAMPLES / "gearbox.step").read_text())
+    nauo = re.findall(
+        r"NEXT_ASSEMBLY_USAGE_OCCURRENCE\('[^']*','(\w+)','[^']*',(#\d+),(#\d+)", flat)
+    assert sorted(n for n, _, _ in nauo) == sorted(GEARBOX_PARTS)
+    assert len({related for _, _, related in nauo}) == len(GEARBOX_PARTS)
+
+
+def test_gearbox_part_files_match_the_assembly(gearbox, tmp_path):
+    parts, _ = gearbox
+    paths = make_samples_module().write_gearbox_parts(tmp_path)
+    assert sorted(p.name for p in paths) == sorted(f"{n}.step" for n in GEARBOX_PARTS)
+    for path in paths:
+        doc = read_step_doc(path)
+        free = TDF_LabelSequence()
+        XCAFDoc_DocumentTool.ShapeTool_s(doc.Main()).GetFreeShapes(free)
+        assert free.Length() == 1, path.name
+        label = free.Value(1)
+        assert label_name(label) == path.stem
+        _, proto, shape = parts[path.stem]
+        assert close_rgb(label_color(label), label_color(proto))
+        single = XCAFDoc_ShapeTool.GetShape_s(label)
+        assert volume_area(single) == pytest.approx(volume_area(shape), rel=1e-9)
+        assert quick_bbox(single) == pytest.approx(quick_bbox(shape), abs=1e-6)
+
+
 # ---------------------------------------------------------------- regeneration
 
 def _facts(path: Path):
@@ -471,14 +667,15 @@ def _facts(path: Path):
     return len(subshapes(shape, TopAbs_FACE)), quick_bbox(shape)
 
 
-def test_make_samples_reproduces_committed_files(tmp_path):
-    run = subprocess.run([sys.executable, str(SCRIPT), str(tmp_path)],
-                         capture_output=True, text=True, timeout=300)
-    assert run.returncode == 0, run.stderr
+def test_make_samples_reproduces_committed_files(regenerated):
     for name in FILES:
-        new, old = _facts(tmp_path / name), _facts(SAMPLES / name)
+        new, old = _facts(regenerated / name), _facts(SAMPLES / name)
         assert new[0] == old[0], f"{name}: face count {new[0]} != committed {old[0]}"
         scale = max(abs(x) for x in old[1])
         for a, b in zip(new[1], old[1]):
             assert math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-6 * scale), (
                 f"{name}: bbox {new[1]} != committed {old[1]}")
+
+
+def test_make_samples_gearbox_byte_identical(regenerated):
+    assert (regenerated / "gearbox.step").read_bytes() == (SAMPLES / "gearbox.step").read_bytes()

@@ -55,8 +55,8 @@ def converted(tmp_path_factory):
 
 
 def test_one_worker_loads_occt_once_for_every_file(converted):
-    # Four samples, one job: one process, the worker, loads OCCT and the stages, once for
-    # all four files; the batch's own process neither (it used to import the pipeline).
+    # The samples, one job: one process, the worker, loads OCCT and the stages, once for
+    # all the files; the batch's own process neither (it used to import the pipeline).
     _, loads = converted
     assert loads["OCP.OCP"] == 1 and loads["prep.pipeline"] == 1, (loads["OCP.OCP"], loads["prep.pipeline"])
 
@@ -68,7 +68,7 @@ def test_stage_times_hold_no_load(converted):
     # is left between stages is bookkeeping, milliseconds.
     out, _ = converted
     parts = json.loads((out / "report.json").read_text(encoding="utf-8"))["parts"]
-    assert len(parts) == 4
+    assert len(parts) == len(list(SAMPLES.glob("*.st*p")) + list(SAMPLES.glob("*.igs")))
     for p in parts:
         gap = p["seconds"] - sum(p["seconds_by_stage"].values())
         assert 0 <= gap < 0.3, (p["source"], p["seconds"], p["seconds_by_stage"])

@@ -164,6 +164,50 @@ def codepage(v: object) -> str:
     return info.name  # canonical, so 'latin-1' and 'iso8859_1' give the same key()
 
 
+def _vector(v: object, what: str) -> tuple[float, float, float]:
+    if not (isinstance(v, (list, tuple)) and len(v) == 3 and all(is_number(x) for x in v)):
+        raise Invalid(f"{what}: expected [x, y, z], got {describe(v)}")
+    out = tuple(float(x) for x in v)
+    if not all(math.isfinite(x) for x in out):
+        raise Invalid(f"{what}: {list(out)} is not finite")
+    return out
+
+
+def viewpoints(v: object) -> tuple:
+    """The scene's own viewpoints: a list of {position: [x, y, z] (mm, the CAD frame),
+    direction: [dx, dy, dz] (optional; without it the point sees all round), fov_deg
+    (optional, (0, 120], default 90)}, stored as ((x, y, z), (dx, dy, dz) or None, fov)."""
+    if v is None:
+        return ()
+    if not isinstance(v, (list, tuple)):
+        raise Invalid(f"expected a list of viewpoints such as [{{position: [0, 0, 1200]}}], got {describe(v)}")
+    return tuple(viewpoint(item, f"viewpoint {i + 1}") for i, item in enumerate(v))
+
+
+def viewpoint(item: object, where: str) -> tuple:
+    """One of `viewpoints`, checked; `where` names it in messages ("viewpoint 2")."""
+    if isinstance(item, (list, tuple)) and len(item) == 3 and not is_number(item[0]):
+        item = {"position": item[0], "direction": item[1], "fov_deg": item[2]}  # the stored form
+    if not isinstance(item, dict):
+        raise Invalid(f"{where}: expected a mapping with position (and direction, fov_deg), got {describe(item)}")
+    unknown = sorted(set(item) - {"position", "direction", "fov_deg"})
+    if unknown:
+        raise Invalid(f"{where}: unknown key {unknown[0]!r}; use position, direction, fov_deg")
+    if "position" not in item:
+        raise Invalid(f"{where}: no position")
+    position = _vector(item["position"], f"{where}: position")
+    direction = item.get("direction")
+    if direction is not None:
+        direction = _vector(direction, f"{where}: direction")
+        if math.hypot(*direction) == 0:
+            raise Invalid(f"{where}: direction is zero")
+    try:
+        fov = number(item.get("fov_deg", 90.0), 0, 120, low_open=True, high_open=False)
+    except Invalid as err:
+        raise Invalid(f"{where}: fov_deg: {err}") from None
+    return position, direction, fov
+
+
 def sequence_of(v: object, kind: type) -> tuple:
     if not (isinstance(v, (list, tuple)) and all(isinstance(x, kind) for x in v)):
         raise Invalid(f"expected a sequence of {kind.__name__}, got {describe(v)}")

@@ -5,7 +5,7 @@ In:  values by key, as keywords (`Settings.from_options(chord_tolerance_mm=0.05,
      material="chrome")`, `settings.with_options(jobs=4)`); the keys, their types, ranges
      and defaults are `prep.config.table`'s. YAML files come in through
      `prep.config.yaml_file`, command-line flags through `prep.config.cli_flags`.
-Out: `Settings` with `.tessellation`, `.healing`, `.uv`, `.materials`, `.output`, `.delivery`, `.jobs`
+Out: `Settings` with `.tessellation`, `.healing`, `.uv`, `.materials`, `.output`, `.delivery`, `.scene`, `.jobs`
      (each field one table key of that section: `settings.tessellation.chord_tolerance_mm`,
      `settings.jobs.part_timeout_s`) and `.overrides`. Per part, `for_part(name)` applies
      the matching override, `mesh_settings(diagonal_mm)` gives the
@@ -83,9 +83,10 @@ UV = _section_class("uv", "UV")
 Materials = _section_class("materials", "Materials")
 Output = _section_class("output", "Output")
 Delivery = _section_class("delivery", "Delivery")
+SceneSettings = _section_class("scene", "SceneSettings")
 Jobs = _section_class("jobs", "Jobs")
 SECTION_CLASSES = {"tessellation": Tessellation, "healing": Healing, "uv": UV, "materials": Materials,
-                   "output": Output, "delivery": Delivery, "jobs": Jobs}
+                   "output": Output, "delivery": Delivery, "scene": SceneSettings, "jobs": Jobs}
 assert tuple(SECTION_CLASSES) == table.SECTIONS
 
 
@@ -130,7 +131,7 @@ class Settings:
     """Everything a conversion run is told, one typed object.
 
     Attributes:
-        tessellation, healing, uv, materials, output, delivery, jobs: one frozen section each; their
+        tessellation, healing, uv, materials, output, delivery, scene, jobs: one frozen section each; their
             fields, types, ranges and defaults are prep.config.table's (README.md's
             "Settings" table), e.g. `settings.tessellation.angle_deg`.
         overrides: per-part settings; the first whose glob matches a part's name wins
@@ -146,6 +147,7 @@ class Settings:
     materials: Materials = dataclasses.field(default_factory=Materials)
     output: Output = dataclasses.field(default_factory=Output)
     delivery: Delivery = dataclasses.field(default_factory=Delivery)
+    scene: SceneSettings = dataclasses.field(default_factory=SceneSettings)
     jobs: Jobs = dataclasses.field(default_factory=Jobs)
     overrides: tuple[Override, ...] = ()
 

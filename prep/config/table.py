@@ -27,7 +27,8 @@ from typing import Callable
 from prep.config import checks
 from prep.materials.presets import DEFAULT_RULES, PRESETS, TANGENT_SOURCES, Preset, Rule
 
-SECTIONS = ("tessellation", "healing", "uv", "materials", "output", "delivery", "jobs")
+SECTIONS = ("tessellation", "healing", "uv", "materials", "output", "delivery", "scene", "jobs")
+HIDDEN_REMOVAL = ("off", "parts", "faces", "triangles")
 MESH_ALGOS = ("delabella", "watson")  # the keys of prep.kernel.tessellate._ALGOS (a test checks)
 UV_MODES = ("atlas", "surface")
 GLTF_FORMATS = ("glb", "gltf")
@@ -198,6 +199,47 @@ TABLE: tuple[Setting, ...] = (
                  "per vertex the largest measured deviation of its triangles, mm (-1: not "
                  "measured)",
             flags=("--deviation-attribute",)),
+    # --------------------------------------------------------------- scene
+    Setting("hidden_removal", "scene", "str", "off", choices=HIDDEN_REMOVAL, noun="hidden-removal mode",
+            help="remove what no view sees (prep.scene): whole placed parts, B-rep faces or "
+                 "triangles; off keeps everything",
+            flags=("--hidden-removal",), metavar="MODE"),
+    Setting("views", "scene", "int", 128, range="[1, inf)",
+            help="viewpoints on a sphere around the scene that hidden removal renders from"),
+    Setting("resolution", "scene", "int", 512, range="[16, inf)",
+            help="pixels per side of each visibility view: detail narrower than a pixel may be missed"),
+    Setting("view_fov_deg", "scene", "float", 30.0, range="(0, 120]",
+            help="field of view of the sphere's views, degrees (each holds the whole scene)"),
+    Setting("viewpoints", "scene", "tuple", (), check=checks.viewpoints,
+            range="a list of {position, direction, fov_deg}",
+            help="places whose view must stay, e.g. the driver's eye: position [x, y, z] mm in "
+                 "the CAD frame, optional direction (without one: all round) and fov_deg"),
+    Setting("adjacency", "scene", "int", 1, range="[0, inf)",
+            help="rings of neighbours kept around every visible face or triangle, so removal "
+                 "opens no crack between views"),
+    Setting("transparent_occludes", "scene", "bool", False,
+            help="let transparent materials (glass) hide what is behind them"),
+    Setting("instance_shapes", "scene", "bool", False,
+            help="parts that are one shape under a rigid motion share one mesh (checked to the "
+                 "chord tolerance)",
+            flags=("--instance-shapes",)),
+    Setting("allow_mirror", "scene", "bool", False,
+            help="instance_shapes also matches mirror images"),
+    Setting("gpu_instancing_min", "scene", "int", 0, range="[0, inf)",
+            help="a mesh placed this many times or more is written with EXT_mesh_gpu_instancing; 0: never"),
+    Setting("min_screen_fraction", "scene", "float", 0.0, range="[0, 1)",
+            help="a part smaller than this fraction of the view height at view_distance_mm gets "
+                 "tiny_parts' treatment; 0: off",
+            flags=("--min-screen-fraction",), metavar="F"),
+    Setting("view_distance_mm", "scene", "float", 5000.0, range="(0, inf)",
+            help="the review distance for min_screen_fraction, mm (seen with view_fov_deg)"),
+    Setting("tiny_parts", "scene", "str", "coarsest", choices=("coarsest", "drop"), noun="tiny-part action",
+            help="what a tiny part gets: its coarsest level of detail (the last of lods, or 10% "
+                 "without lods), or dropped"),
+    Setting("merge", "scene", "bool", False,
+            help="prep batch also writes OUT/scene.glb: every input file's parts placed in one "
+                 "scene, the scene stage run over all of them at once",
+            flags=("--merge",)),
     # --------------------------------------------------------------- jobs
     Setting("jobs", "jobs", "int", 1, range="[1, inf)", run_only=True,
             help="input files converted at once (worker processes, or Dask workers of a local "

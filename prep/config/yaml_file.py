@@ -25,6 +25,7 @@ Layout (every key optional unless marked; unknown keys are errors at every level
     healing: {sew: true, crease_deg: 30}                      # the healing keys
     uv: {uv_mode: null, mm_per_repeat: 100}                   # the uv keys
     delivery: {deviation_attribute: false}                     # the delivery keys
+    scene: {hidden_removal: parts, views: 128, viewpoints: [{position: [1800, -400, 1100]}]}
     jobs: 2                      # the worker count; or a mapping, the jobs section:
     # jobs: {jobs: 2, part_timeout_s: 900, executor: local, allow_partial: false}
     materials:                   # top level only (not in profiles)
@@ -70,7 +71,7 @@ from typing import Iterable, NoReturn
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
-from prep.config import table
+from prep.config import checks, table
 from prep.config.checks import Invalid, Shape, choice, count, describe, did_you_mean, number, show
 from prep.config.settings import Override, Settings
 from prep.config.table import TOLERANCES
@@ -80,7 +81,7 @@ from prep.materials.presets import DEFAULT_PRESET, MODELS, PRESET_FIELDS, PRESET
 # The sections a file writes as mappings (materials: is read by _materials). There is no
 # `output:` section: in a job file `output:` is the output directory, so the output keys,
 # like the jobs keys and `material` before their sections existed, sit at the top level.
-_MAPPED = ("tessellation", "healing", "uv", "delivery", "jobs")
+_MAPPED = ("tessellation", "healing", "uv", "delivery", "scene", "jobs")
 _TOP_SECTIONS = ("materials", "output", "jobs")
 _SECTION_NAMES = ("materials",) + _MAPPED  # the order of the "known keys" tip
 TOP_KEYS = ("overrides",) + tuple(s.key for s in table.TABLE if s.yaml and s.section in _TOP_SECTIONS)
@@ -327,6 +328,20 @@ def _settings_mapping(doc: _Doc, entries, keypath: str, allowed: tuple[str, ...]
         path = _join(keypath, name)
         if name == "overrides":
             out[name] = _overrides(doc, vn, path)
+            continue
+        if name == "viewpoints" and isinstance(vn, SequenceNode):
+            doc.is_a(vn, SequenceNode, path)
+            for j, n in enumerate(vn.value):  # plain lists and mappings only, no tags
+                doc.is_a(n, MappingNode, f"{path}[{j}]")
+                for _, sub in (n.value if isinstance(n, MappingNode) else ()):
+                    doc.is_a(sub, SequenceNode, f"{path}[{j}]")
+            items = []
+            for j, n in enumerate(vn.value):  # an error points at the viewpoint's own line
+                try:
+                    items.append(checks.viewpoint(doc.loader.construct_object(n, deep=True), f"viewpoint {j + 1}"))
+                except Invalid as err:
+                    doc.fail(n, path, str(err))
+            out[name] = tuple(items)
             continue
         if name == "lods" and isinstance(vn, SequenceNode):
             items = []

@@ -56,6 +56,7 @@ KHR_MATERIALS_IOR = "KHR_materials_ior"
 KHR_MATERIALS_TRANSMISSION = "KHR_materials_transmission"
 KHR_TEXTURE_TRANSFORM = "KHR_texture_transform"
 MSFT_LOD = "MSFT_lod"
+EXT_MESH_GPU_INSTANCING = "EXT_mesh_gpu_instancing"
 PREP_MATERIALS_SHADING = "PREP_materials_shading"
 
 IOR_DEFAULT = 1.5  # KHR_materials_ior's value when the extension is absent

@@ -6,8 +6,10 @@ In:  a path: .glb, or .gltf whose buffers and images are base64 `data:` URIs or 
 Out: `Gltf`: the JSON document as parsed, the buffers (bytes), and the accessor arrays that
      mesh primitives use, decoded: (count, components), float32 for FLOAT and for normalized
      integer accessors (value / type max, at least -1), else the stored integer type;
-     read-only. `image_bytes` gives an image's encoded bytes, `node_matrix` a node's local
-     transform and `mesh_instances` the default scene's meshes with their world matrices.
+     read-only; likewise the EXT_mesh_gpu_instancing attributes of nodes. `image_bytes`
+     gives an image's encoded bytes, `node_matrix` a node's local transform and
+     `mesh_instances` the default scene's meshes with their world matrices, one per
+     instance of an EXT_mesh_gpu_instancing node.
 Units: as stored: glTF's metres and radians. Matrices are (4, 4) float64 for column vectors
      (world = parent @ local).
 
@@ -24,7 +26,9 @@ Checked, each failure a one-line `PrepError` "FILE: JSON.path: problem" (for exa
     vertex count;
   * materials: core factors, the clearcoat and anisotropy numbers, and the keys of
     `PREP_materials_shading` by the types `prep.gltf.codes` gives them;
-  * the node tree has no cycles.
+  * the node tree has no cycles;
+  * EXT_mesh_gpu_instancing: TRANSLATION and SCALE are VEC3 FLOAT, ROTATION VEC4 FLOAT (or
+    normalized BYTE / SHORT), all of one count and finite; other attributes are counted.
 Not read, so not checked: animations, skins, cameras, morph targets; sparse accessors are
 refused where a mesh uses one.
 """
@@ -56,6 +60,13 @@ _ATTRIBUTES = {
     "COLOR_0": (_FLOATS, _UNORMS, ("VEC3", "VEC4")),
 }
 _INDEX_TYPES = frozenset({codes.UNSIGNED_BYTE, codes.UNSIGNED_SHORT, codes.UNSIGNED_INT})
+EXT_MESH_GPU_INSTANCING = codes.EXT_MESH_GPU_INSTANCING
+# The extension's attributes as _ATTRIBUTES (its spec: TRANSLATION and SCALE float only).
+_INSTANCE_ATTRIBUTES = {
+    "TRANSLATION": (_FLOATS, frozenset(), ("VEC3",)),
+    "ROTATION": (_FLOATS, frozenset({codes.BYTE, codes.SHORT}), ("VEC4",)),
+    "SCALE": (_FLOATS, frozenset(), ("VEC3",)),
+}
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,7 +74,8 @@ class Gltf:
     """One file, read and checked.
 
     path: the file; document: its JSON; buffers: one bytes per `buffers` entry; accessors:
-    accessor index -> decoded array, for every accessor a mesh primitive uses."""
+    accessor index -> decoded array, for every accessor a mesh primitive or an
+    EXT_mesh_gpu_instancing attribute uses."""
 
     path: Path
     document: dict
@@ -122,7 +134,7 @@ def read_gltf(path) -> Gltf:
     for i, mesh in enumerate(c.array("meshes")):
         c.mesh(i, mesh, buffers, accessors)
     for i, node in enumerate(c.array("nodes")):
-        c.node(i, node)
+        c.node(i, node, buffers, accessors)
     c.node_tree()
     for i, scene in enumerate(c.array("scenes")):
         c.index_list(scene, "nodes", f"scenes[{i}]", "nodes", "node")
@@ -152,7 +164,8 @@ def mesh_instances(g: Gltf) -> list[tuple[int, int, np.ndarray]]:
     """(node index, mesh index, world matrix (4, 4)) for every node with a mesh in the
     default scene (`scene`, else scenes[0]; without scenes, every node that is no node's
     child), depth first in preorder, children in their order. A node reached along two
-    paths is listed twice."""
+    paths is listed twice; a node with EXT_mesh_gpu_instancing once per instance, in
+    instance order, world = node world @ T(translation) @ R(rotation) @ S(scale)."""
     j = g.document
     nodes = j.get("nodes", [])
     scenes = j.get("scenes", [])
@@ -167,7 +180,16 @@ def mesh_instances(g: Gltf) -> list[tuple[int, int, np.ndarray]]:
         ni, parent = stack.pop()
         n = nodes[ni]
         world = parent @ node_matrix(n)
-        if "mesh" in n:
+        instancing = n.get("extensions", {}).get(EXT_MESH_GPU_INSTANCING)
+        if "mesh" in n and instancing is not None:
+            trs = {key: g.accessors[ai] for key, ai in instancing["attributes"].items()
+                   if key in _INSTANCE_ATTRIBUTES}
+            count = next(iter(g.document["accessors"][ai]["count"]
+                              for ai in instancing["attributes"].values()), 0)
+            for k in range(count):
+                local = node_matrix({key.lower(): a[k] for key, a in trs.items()})
+                out.append((ni, n["mesh"], world @ local))
+        elif "mesh" in n:
             out.append((ni, n["mesh"], world))
         for c in reversed(n.get("children", [])):
             stack.append((c, world))
@@ -493,17 +515,7 @@ class _Checker:
             ai = self.index(attrs, name, f"{where}.attributes", "accessors", "accessor")
             acc = self.doc["accessors"][ai]
             if name in _ATTRIBUTES:
-                floats, unorms, types = _ATTRIBUTES[name]
-                ctype = acc["componentType"]
-                if not (ctype in floats or (ctype in unorms and acc.get("normalized"))):
-                    allowed = "FLOAT" + (", or normalized UNSIGNED_BYTE / UNSIGNED_SHORT" if unorms else "")
-                    norm = " (not normalized)" if ctype in unorms else ""
-                    self.fail(at, f"accessor {ai} is {codes.COMPONENT_NAMES[ctype]}{norm}; "
-                                  f"{name} must be {allowed}")
-                if acc["type"] not in types:
-                    self.fail(at, f"accessor {ai} is {acc['type']}; {name} must be {' or '.join(types)}")
-                if ai not in arrays:
-                    arrays[ai] = self.decode(ai, buffers)
+                self.attribute(name, ai, _ATTRIBUTES[name], at, buffers, arrays)
             counts[name] = (ai, acc["count"])
         if "POSITION" in counts:
             pa, n = counts["POSITION"]
@@ -532,12 +544,55 @@ class _Checker:
             self.fail(at, f"accessor {ii}: index {int(idx.max())} out of range "
                           f"({counts['POSITION'][1]} vertices)")
 
-    def node(self, i: int, n: dict) -> None:
+    def attribute(self, name: str, ai: int, spec: tuple, at: str, buffers: tuple, arrays: dict) -> None:
+        """Accessor `ai`, used as attribute `name`, has a component type and type that
+        `spec` (floats, normalized integers, types) allows; decoded into `arrays`."""
+        floats, unorms, types = spec
+        acc = self.doc["accessors"][ai]
+        ctype = acc["componentType"]
+        if not (ctype in floats or (ctype in unorms and acc.get("normalized"))):
+            allowed = "FLOAT" + (", or normalized " + " / ".join(codes.COMPONENT_NAMES[c] for c in sorted(unorms))
+                                 if unorms else "")
+            norm = " (not normalized)" if ctype in unorms else ""
+            self.fail(at, f"accessor {ai} is {codes.COMPONENT_NAMES[ctype]}{norm}; "
+                          f"{name} must be {allowed}")
+        if acc["type"] not in types:
+            self.fail(at, f"accessor {ai} is {acc['type']}; {name} must be {' or '.join(types)}")
+        if ai not in arrays:
+            arrays[ai] = self.decode(ai, buffers)
+
+    def node(self, i: int, n: dict, buffers: tuple, arrays: dict) -> None:
         where = f"nodes[{i}]"
         self.index(n, "mesh", where, "meshes", "mesh")
         self.index_list(n, "children", where, "nodes", "node")
         for key, size in (("matrix", 16), ("translation", 3), ("rotation", 4), ("scale", 3)):
             self.field(n, key, where, "numbers", n=size)
+        ext = self.field(n, "extensions", where, "object") or {}
+        instancing = self.field(ext, EXT_MESH_GPU_INSTANCING, f"{where}.extensions", "object")
+        if instancing is not None:
+            self.instancing(instancing, f"{where}.extensions.{EXT_MESH_GPU_INSTANCING}", buffers, arrays)
+
+    def instancing(self, ext: dict, where: str, buffers: tuple, arrays: dict) -> None:
+        """An EXT_mesh_gpu_instancing object: its attributes as the module docstring says."""
+        attrs = self.field(ext, "attributes", where, "object", required=True)
+        if not attrs:
+            self.fail(f"{where}.attributes", "expected at least one attribute, got none")
+        at = f"{where}.attributes"
+        first = None  # (name, accessor, count) all others must match
+        for name in attrs:
+            ai = self.index(attrs, name, at, "accessors", "accessor")
+            count = self.doc["accessors"][ai]["count"]
+            if name in _INSTANCE_ATTRIBUTES:
+                self.attribute(name, ai, _INSTANCE_ATTRIBUTES[name], f"{at}.{name}", buffers, arrays)
+                finite = np.isfinite(arrays[ai]).all(axis=1)
+                if not finite.all():
+                    self.fail(f"{at}.{name}", f"accessor {ai} holds NaN or infinite values "
+                                              f"(instance {int(np.argmin(finite))})")
+            if first is None:
+                first = (name, ai, count)
+            elif count != first[2]:
+                self.fail(f"{at}.{name}", f"accessor {ai} has {count} elements, "
+                                          f"{first[0]} (accessor {first[1]}) has {first[2]}")
 
     def node_tree(self) -> None:
         """No node is its own ancestor (iterative colouring: deep trees need no recursion)."""

@@ -23,6 +23,22 @@ Layout of the file:
     `PrepError`.
   * Z-up scenes (`scene.up_axis`, CAD's convention) are turned -90 degrees about X at the
     roots, since glTF's up is +Y.
+  * GPU instancing (`scene.gpu_instancing_min` > 0): a part placed by at least that many
+    leaf nodes (a part and no children; every path to a shared sub-assembly counts) is
+    written as one extra root node named after the part (two where some placements mirror
+    it, see below), carrying its mesh and EXT_mesh_gpu_instancing: per instance, in
+    preorder, float32 TRANSLATION (m) and ROTATION (unit quaternion x y z w), and SCALE
+    only where some scale is not 1. Each instance is its leaf's whole chain from the root
+    (Z-up turn and part origin included) relative to the node, whose translation is the
+    instances' bounding-box centre rounded to whole mm, so float32 keeps their spread, not
+    their distance from the origin. Mirrored placements (det < 0) get a second such node
+    whose own scale (1, -1, 1) holds the mirror, so that no instance mirrors: a GPU cannot
+    flip the winding per instance, and viewers (three.js) flip it by the node's
+    determinant only. The leaves are not written (an assembly left without children
+    stays, empty); their names go, in instance order, into the node's
+    `extras.prep.instance_names`. The extension is also in extensionsRequired: there is no
+    fallback, a viewer without it would draw one copy. A part where some placement's world
+    transform is not T R S (a non-uniform scale under a rotation) is written as plain nodes.
   * one mesh per referenced `Part` (name = part name, extras = its provenance), shared by
     every node placing it; one primitive per distinct (colour, material preset) in the part,
     in order of first appearance; one material per distinct pair across the file, named by
@@ -37,7 +53,7 @@ Layout of the file:
   * materials: the core pbrMetallicRoughness fallback always; KHR_materials_clearcoat,
     _anisotropy, _ior, _transmission and KHR_texture_transform where a preset uses them;
     PREP_materials_shading (prep/schema/) for prep's renderer. All in extensionsUsed, none
-    in extensionsRequired. Textures are PNG in buffer views, each image written once.
+    in extensionsRequired (only EXT_mesh_gpu_instancing is required). Textures are PNG in buffer views, each image written once.
   * `asset.extras` = `scene.extras` updated by the `extras` argument (provenance and
     settings belong to the asset, not to a scene a viewer may rename); omitted when empty.
 
@@ -105,6 +121,7 @@ def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = No
 
 
 _TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4"}
+EXT_MESH_GPU_INSTANCING = codes.EXT_MESH_GPU_INSTANCING
 DEVIATION = "_DEVIATION"  # application-specific attributes start with "_" (glTF 2.0, 3.7.2.1)
 DEVIATION_UNMEASURED = -1.0  # _DEVIATION of a vertex none of whose triangles was measured
 
@@ -160,7 +177,7 @@ class _Builder:
         self._mesh_of_part: dict[int, tuple[int | None, np.ndarray]] = {}
         self._lods_of_part: dict[int, tuple[list[int], list[float]]] = {}
 
-    def add_view(self, data: np.ndarray | bytes, target: int | None, kind: str) -> int:
+    def add_view(self, data: np.ndarray | bytes, target: int | None, kind: str | None) -> int:
         raw = data if isinstance(data, bytes) else data.tobytes()
         view = {"buffer": 0, "byteLength": len(raw)}
         if target is not None:  # image views have none: the spec forbids a target there
@@ -174,10 +191,13 @@ class _Builder:
             self.chunks.append(bytes(pad))
         self.length += len(raw) + pad
         # _DEVIATION's count appears only where it is written: default outputs report as before.
-        self.counts[kind] = self.counts.get(kind, 0) + len(raw)
+        # kind None (instance transforms) is not counted: the report's ByteCounts has no
+        # field for it, and would refuse a key it does not know.
+        if kind is not None:
+            self.counts[kind] = self.counts.get(kind, 0) + len(raw)
         return len(self.buffer_views) - 1
 
-    def add_accessor(self, data: np.ndarray, target: int, kind: str, **fields) -> int:
+    def add_accessor(self, data: np.ndarray, target: int | None, kind: str | None, **fields) -> int:
         component = {np.dtype("<f4"): codes.FLOAT, np.dtype("<u2"): codes.UNSIGNED_SHORT,
                      np.dtype("<u4"): codes.UNSIGNED_INT}[data.dtype]
         accessor = {"bufferView": self.add_view(data, target, kind), "componentType": component,
@@ -258,6 +278,8 @@ class _Builder:
         for mesh in lods:
             lod_node = {k: v for k, v in node.items() if k in ("translation", "rotation", "scale")}
             lod_node["mesh"] = mesh
+            if EXT_MESH_GPU_INSTANCING in node.get("extensions", {}):  # a level replaces every instance
+                lod_node["extensions"] = {EXT_MESH_GPU_INSTANCING: node["extensions"][EXT_MESH_GPU_INSTANCING]}
             if "name" in node:
                 lod_node["name"] = f"{node['name']} LOD{len(ids) + 1}"
             self.nodes.append(lod_node)
@@ -279,8 +301,21 @@ def _build(scene: Scene, extras: dict | None, layout: list | None = None) -> tup
     b.mm_per_repeat = float(scene.mm_per_repeat)
     b.deviation = bool(scene.deviation_attribute)
     assert scene.up_axis in ("y", "z"), scene.up_axis
-    roots = [_add_node_tree(b, scene, r, _Z_UP_TO_Y_UP if scene.up_axis == "z" else None)
-             for r in scene.roots]
+    up = _Z_UP_TO_Y_UP if scene.up_axis == "z" else None
+    if scene.gpu_instancing_min > 0:
+        collapse = {p: placed for p, placed in _leaf_placements(scene, up).items()
+                    if len(placed) >= scene.gpu_instancing_min
+                    and all(_is_trs(world) for _, world in placed)}
+        roots = [_add_node_tree(b, scene, r, up, collapse) for r in scene.roots]
+        roots = [r for r in roots if r is not None]
+        for p, placed in collapse.items():
+            for mirrored in (False, True):
+                group = [x for x in placed if (np.linalg.det(x[1][:3, :3]) < 0) == mirrored]
+                node = _add_instancing_node(b, scene, p, group, mirrored) if group else None
+                if node is not None:
+                    roots.append(node)
+    else:
+        roots = [_add_node_tree(b, scene, r, up) for r in scene.roots]
 
     asset: dict = {"generator": f"prep {__version__}", "version": "2.0"}
     merged = {**scene.extras, **(extras or {})}
@@ -298,8 +333,11 @@ def _build(scene: Scene, extras: dict | None, layout: list | None = None) -> tup
         if values:
             doc[key] = values
     if b.extensions:
-        # Used, never required: every material keeps a complete core fallback.
+        # Used, not required: every material keeps a complete core fallback.
         doc["extensionsUsed"] = sorted(b.extensions)
+    if EXT_MESH_GPU_INSTANCING in b.extensions:
+        # No fallback there: a viewer that ignored it would draw one copy at the node.
+        doc["extensionsRequired"] = [EXT_MESH_GPU_INSTANCING]
     if b.length:
         doc["buffers"] = [{"byteLength": b.length}]
     if layout is not None:
@@ -319,11 +357,14 @@ def _json_bytes(doc: dict) -> bytes:
 _Z_UP_TO_Y_UP = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0], [0, -1, 0, 0], [0, 0, 0, 1]])
 
 
-def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None = None) -> int:
+def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None = None,
+                   collapse: dict | None = None) -> int | None:
     """Emit the subtree under scene node `root` in preorder; return its glTF index. `up`
-    (4x4), where given, is applied to the root before its own matrix."""
+    (4x4), where given, is applied to the root before its own matrix. Leaves placing a part
+    in `collapse` (`_leaf_placements`' keys) are left out where the part has a mesh: its
+    instancing node draws them; None where `root` itself was such a leaf."""
     # Iterative, so deep assemblies can't hit Python's recursion limit.
-    out_root = -1
+    out_root = None
     stack: list[tuple[int, int | None, tuple[int, ...]]] = [(root, None, ())]
     while stack:
         i, parent, ancestors = stack.pop()
@@ -339,6 +380,8 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None =
         if node.name:
             out["name"] = node.name
         mesh, origin = (None, None) if node.part is None else b.mesh(scene, node.part)
+        if collapse and mesh is not None and not node.children and node.part in collapse:
+            continue
         if mesh is not None and not node.children:
             out["mesh"] = mesh
             matrix = _times_translation(matrix, origin)
@@ -370,6 +413,88 @@ def _times_translation(matrix: np.ndarray, offset_mm: np.ndarray) -> np.ndarray:
     out[:, 3] = (matrix[:, 0] * offset_mm[0] + matrix[:, 1] * offset_mm[1]
                  + matrix[:, 2] * offset_mm[2] + matrix[:, 3])
     return out
+
+
+def _times(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b of 4x4s, written out for the same reason as `_times_translation`."""
+    return a[:, 0:1] * b[0:1, :] + a[:, 1:2] * b[1:2, :] + a[:, 2:3] * b[2:3, :] + a[:, 3:4] * b[3:4, :]
+
+
+def _leaf_placements(scene: Scene, up: np.ndarray | None) -> dict[int, list[tuple[str, np.ndarray]]]:
+    """Per part, in order of first placement: (name, world matrix mm) of every leaf (a node
+    with a part and no children) placing it, in the writer's preorder, each path to a
+    shared sub-assembly once; `up` as in `_add_node_tree`. The part origin is not in it."""
+    out: dict[int, list[tuple[str, np.ndarray]]] = {}
+    for root in scene.roots:
+        stack: list[tuple[int, np.ndarray | None, tuple[int, ...]]] = [(root, None, ())]
+        while stack:
+            i, parent, ancestors = stack.pop()
+            assert 0 <= i < len(scene.nodes), f"node index {i} out of range"
+            assert i not in ancestors, f"node {i} is its own ancestor"
+            node = scene.nodes[i]
+            matrix = np.asarray(node.matrix, dtype=np.float64)
+            assert matrix.shape == (4, 4), matrix.shape
+            if parent is None:
+                world = up @ matrix if up is not None else matrix  # as _add_node_tree turns it
+            else:
+                world = _times(parent, matrix)
+            if node.part is not None and not node.children:
+                out.setdefault(node.part, []).append((node.name, world))
+            for child in reversed(node.children):
+                stack.append((child, world, ancestors + (i,)))
+    return out
+
+
+def _is_trs(matrix_mm: np.ndarray) -> bool:
+    """Whether `_trs` can write this matrix (a chain of T R S nodes can compose to a shear,
+    which one instance's T R S cannot hold)."""
+    try:
+        _trs(matrix_mm, "")
+    except PrepError:
+        return False
+    return True
+
+
+def _add_instancing_node(b: _Builder, scene: Scene, part: int,
+                         placed: list[tuple[str, np.ndarray]], mirrored: bool) -> int | None:
+    """Append the root node that draws `part` at every (name, world mm) in `placed` through
+    EXT_mesh_gpu_instancing (see the module docstring); its index, or None where the part
+    has no mesh. `mirrored`: every world in `placed` mirrors (det < 0); the node then
+    carries scale (1, -1, 1) and each instance the rest, a rotation."""
+    mesh, origin = b.mesh(scene, part)
+    if mesh is None:
+        return None
+    worlds = [_times_translation(world, origin) for _, world in placed]
+    t_mm = np.array([w[:3, 3] for w in worlds])
+    # As the part origin: float32 then holds the instances' offsets from a nearby point.
+    centre = np.round((t_mm.min(axis=0) + t_mm.max(axis=0)) / 2) + 0.0
+    t, q, s = [], [], []
+    for w in worlds:
+        rel = w.copy()
+        rel[:3, 3] = w[:3, 3] - centre
+        if mirrored:
+            rel[1] = -rel[1]  # diag(1, -1, 1) @ rel: exact, and undone by the node's scale
+        trs = _trs(rel, "")  # every world passed _is_trs
+        t.append(trs.get("translation", (0.0, 0.0, 0.0)))
+        q.append(trs.get("rotation", (0.0, 0.0, 0.0, 1.0)))
+        s.append(trs.get("scale", (1.0, 1.0, 1.0)))
+    attributes = {"TRANSLATION": b.add_accessor(np.array(t, dtype="<f4"), None, None),
+                  "ROTATION": b.add_accessor(np.array(q, dtype="<f4"), None, None)}
+    scale = np.array(s, dtype="<f4")
+    if (scale != 1).any():
+        attributes["SCALE"] = b.add_accessor(scale, None, None)
+    node: dict = {"mesh": mesh, "extensions": {EXT_MESH_GPU_INSTANCING: {"attributes": attributes}},
+                  "extras": {"prep": {"instance_names": [name for name, _ in placed]}}}
+    if scene.parts[part].name:
+        node["name"] = scene.parts[part].name
+    frame = _times_translation(np.eye(4), centre)
+    if mirrored:
+        frame[1, 1] = -1.0
+    node.update(_trs(frame, "the instancing node"))
+    b.nodes.append(node)
+    b.attach(scene, part, node)
+    b.extensions.add(EXT_MESH_GPU_INSTANCING)
+    return len(b.nodes) - 1
 
 
 def _trs(matrix_mm: np.ndarray, what: str) -> dict:

@@ -77,6 +77,7 @@ def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force
     contents: dict[str, str | None] = {}
     t0 = time.perf_counter()
     timeout = float(settings.jobs.part_timeout_s)
+    run_settings, settings = settings, file_settings(settings)
 
     def finish(entry: dict) -> None:
         from prep.report.records import entry_from_dict
@@ -138,19 +139,103 @@ def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force
         if pool is not None:
             _load_report_modules(settings)  # meanwhile, on the other core
             pool.run()
-            pool.release()  # the workers exit while the report is written
         elif todo:
             from prep.jobs.cluster import run_dask
 
             run_dask(todo, settings, jobs, timeout, finish)
-        return _write_report([results[str(f)] for f in files], skipped, out_dir, settings, write_errors, t0)
+        merged = None
+        if run_settings.scene.merge:
+            entries = [results[str(f)] for f in files]
+            merged = _merge(entries, names, out_dir, run_settings, pool, timeout, force, write_errors)
+        if pool is not None:
+            pool.release()  # the workers exit while the report is written
+        return _write_report([results[str(f)] for f in files], skipped, out_dir, run_settings, write_errors, t0,
+                             merged=merged)
     finally:
         if pool is not None:
             pool.close()
 
 
+def file_settings(settings):
+    """The settings each file converts under. With `scene.merge` the scene stage runs once
+    over the merged scene, not per file: the files get the scene section's defaults (and
+    merge, so that they keep their scene data), and a change to the scene settings
+    rebuilds the merged scene only, not the files."""
+    if not settings.scene.merge:
+        return settings
+    from prep.config import table
+
+    defaults = {k: table.BY_KEY[k].default for k in table.SECTION_KEYS["scene"]}
+    return settings.with_options(**dict(defaults, merge=True))
+
+
+def merged_name(names: list[str], suffix: str) -> str:
+    """The merged scene's file name: scene<suffix>, unless an input's output has it."""
+    name = "scene" + suffix
+    k = 1
+    while name in names:
+        name = f"scene-merged{'' if k == 1 else k}{suffix}"
+        k += 1
+    return name
+
+
+def _merge(entries: list[dict], names: list[str], out_dir: Path, settings, pool, timeout: float, force: bool,
+           write_errors: list[str]) -> dict:
+    """OUT/scene.glb from the converted files' scene data, in a worker (the stage renders
+    and simplifies; this process stays light), or the last run's where nothing it depends
+    on changed; returns its `MergedScene` entry."""
+    from prep.jobs import cache
+    from prep.pipeline import scene_data_path
+
+    suffix = "." + settings.output.gltf_format
+    out = str(out_dir / merged_name(names, suffix))
+    inputs = tuple((e["source"], e["output"]) for e in entries if e.get("status") == "ok" and e.get("output"))
+    digests = []
+    for src, o in inputs:
+        try:
+            digests.append([os.path.basename(o), cache.file_digest(scene_data_path(o))])
+        except OSError:
+            digests.append([os.path.basename(o), None])
+    key = hashlib.sha256(json.dumps([__version__, settings.key(), digests]).encode()).hexdigest()
+    if settings.jobs.cache and not force and all(d for _, d in digests):
+        hit, _ = cache.find(out, key, None)
+        if hit is not None:
+            return dict(hit, cached=True)
+    cache.forget(out)
+    got: list[dict] = []
+    task = (out, out, settings, None, inputs)
+    if pool is None:
+        from prep.jobs.worker import LocalPool
+
+        pool = LocalPool(1, timeout, got.append)
+        try:
+            pool.submit(task)
+            pool.run()
+        finally:
+            pool.close()
+    else:
+        finish, pool.finish = pool.finish, got.append
+        try:
+            pool.submit(task)
+            pool.run()
+        finally:
+            pool.finish = finish
+    from prep.report.records import MergedScene
+
+    entry = got[0] if got else {}
+    if "sources" not in entry:  # the worker died: its failed entry is a file's
+        entry = MergedScene(status="failed", error=entry.get("error") or f"{out}: the merge gave no result",
+                            sources=tuple(s for s, _ in inputs)).to_dict()
+    if entry.get("status") == "ok" and settings.jobs.cache:
+        try:
+            cache.store(out, key, entry)
+        except (PrepError, OSError) as err:
+            _write_error(write_errors, f"cache record not written (merged again next run): {err}")
+    return entry
+
+
 def _write_report(parts: list[dict], skipped, out_dir: Path, settings, write_errors: list[str],
-                  t0: float) -> dict:
+                  t0: float, merged: dict | None = None) -> dict:
     """The converted files' entries and the skipped paths' into OUT/report.json (and
     report.html, previews, validation as the settings ask); returns the report. `t0`:
     the batch's start (perf_counter), for its total time."""
@@ -165,8 +250,11 @@ def _write_report(parts: list[dict], skipped, out_dir: Path, settings, write_err
     if settings.output.validate_gltf:
         _validate_outputs(parts)
     records = tuple(entry_from_dict(p) for p in parts)
+    from prep.report.records import MergedScene
+
     report = Report(prep_version=__version__, settings=_settings_dict(settings),
-                    totals=Totals.of(records, time.perf_counter() - t0), parts=records).to_dict()
+                    totals=Totals.of(records, time.perf_counter() - t0), parts=records,
+                    scene=None if merged is None else MergedScene.from_dict(merged)).to_dict()
     if settings.output.report_html:
         from prep.report.html import write_html
 

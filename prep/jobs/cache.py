@@ -59,11 +59,14 @@ def keys(source: str | os.PathLike, settings) -> tuple[str, str]:
 
 def outputs_of(output: str | os.PathLike) -> list[Path]:
     """The files a conversion to `output` may write: the .glb, or the .gltf and its .bin;
-    then the inspection sidecar (`prep.report.inspect.sidecar_path`), written with report_3d."""
+    then the two it writes only on request: the inspection sidecar
+    (`prep.report.inspect.sidecar_path`, report_3d) and the scene data a merged scene reads
+    (`prep.pipeline.scene_data_path`, scene.merge)."""
     from prep.report.inspect import sidecar_path
 
     out = Path(output)
-    return ([out, out.with_suffix(".bin")] if out.suffix == ".gltf" else [out]) + [sidecar_path(out)]
+    return (([out, out.with_suffix(".bin")] if out.suffix == ".gltf" else [out])
+            + [sidecar_path(out), out.parent / CACHE_DIR / (out.name + ".scene.pickle")])
 
 
 def _record_path(output: str | os.PathLike) -> Path:
@@ -96,12 +99,13 @@ def find(output: str | os.PathLike, cache_key: str, content: str) -> tuple[dict 
     if not (exact or near) or not _readable(entry):
         return None, None
     files = record.get("outputs", {})
-    *written, side = outputs_of(output)
+    *written, side, data = outputs_of(output)
     # A sidecar the record lacks was not written (report_3d off, itself in the key): then
-    # none may have appeared since either.
+    # none may have appeared since either. Scene data is private to the cache: one the
+    # record lacks is left from another run's settings (merge is in the key) and ignored.
     if side.name not in files and side.exists():
         return None, None
-    for path in written + ([side] if side.name in files else []):
+    for path in written + [p for p in (side, data) if p.name in files]:
         want = files.get(path.name)
         if not path.is_file() or want is None or want != file_digest(path):
             return None, None
@@ -111,10 +115,11 @@ def find(output: str | os.PathLike, cache_key: str, content: str) -> tuple[dict 
 def _readable(entry) -> bool:
     """Whether a stored entry still reads as a report record (`prep.report.records`): one
     that does not is rebuilt rather than reported."""
-    from prep.report.records import entry_from_dict
+    from prep.report.records import MergedScene, entry_from_dict
 
     try:
-        entry_from_dict(entry)
+        # The merged scene's record (OUT/scene.glb) or a file's.
+        (MergedScene.from_dict if isinstance(entry, dict) and "sources" in entry else entry_from_dict)(entry)
     except ValueError:
         return False
     return True

@@ -74,7 +74,7 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
         os.register_at_fork(after_in_child=_die_with_parent)
     # Here, not at the top: the batch imports this module too, and must not load the
     # stages (OCCT and the mesh stack) that only its workers run.
-    from prep.pipeline import convert_file
+    from prep.pipeline import run_task
 
     while True:
         try:
@@ -88,7 +88,7 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
         if deadline is not None:
             deadline.set(time.monotonic() + timeout + PART_TIMEOUT_GRACE_S)
         try:
-            entry = convert_file(*task)
+            entry = run_task(*task)
         except MemoryError:  # raised outside convert_file's own handler (while reporting)
             entry = failed_entry(task[0], f"{task[0]}: out of memory", None)
         if deadline is not None:

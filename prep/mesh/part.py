@@ -145,6 +145,9 @@ class Scene:
             turn the roots -90 degrees about X, since glTF's up is +Y; "y" writes as is.
         deviation_attribute: whether the glTF writer gives the full-resolution primitives a
             _DEVIATION vertex attribute (mm) from each part's `triangle_deviation`.
+        gpu_instancing_min: a part placed by at least this many leaf nodes is written as
+            one node with EXT_mesh_gpu_instancing (0: never); as two where some of the
+            placements mirror it (`prep.gltf.write`).
     """
 
     source: str
@@ -160,3 +163,4 @@ class Scene:
     part_lods: tuple = ()
     double_sided: tuple = ()
     deviation_attribute: bool = False
+    gpu_instancing_min: int = 0

@@ -312,7 +312,8 @@ class MeshRecord(Record):
 
     Attributes:
         name: the prototype's name.
-        triangles: triangles written for it (once, however often it is placed).
+        triangles: triangles written for it (once, however often it is placed), before the
+            scene stage (the file's `scene` entry says what that stage kept).
         max_deviation_mm: largest measured distance of the written mesh from the exact
             B-rep surfaces, mm (the triangles healing changed measured again).
         mesh_max_deviation_mm: the same for the mesh before healing, mm.
@@ -430,6 +431,7 @@ class StageSeconds(Record):
         weld: mesh healing, s.
         uv: texture coordinates and tangents, s.
         lod: levels of detail, s.
+        scene: the scene stage (instancing, tiny parts, hidden removal; `prep.scene.stage`), s.
         write: writing the glTF, s; null until it is written (`prep.api.Conversion.save`).
     """
 
@@ -440,7 +442,112 @@ class StageSeconds(Record):
     weld: float
     uv: float
     lod: float
+    scene: float = 0.0
     write: float | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class ScenePart(Record):
+    """What the scene stage did to one prototype (`prep.scene.stage`).
+
+    Attributes:
+        name: the prototype's name.
+        part: its index among the file's prototypes (its mesh entry).
+        instances_before: nodes placing it before the stage.
+        instances_after: nodes placing it after (0: gone from the file, hidden, dropped as
+            tiny, or placed through the mesh it is an instance of).
+        triangles_before: its triangles before the stage.
+        triangles_after: its triangles written (0 where nothing places it).
+        faces_before: B-rep faces with triangles before the stage.
+        faces_after: B-rep faces with triangles written.
+        instance_of: the prototype whose mesh now stands for it (instance_shapes), or null.
+        instance_distance_mm: the measured symmetric Hausdorff distance between that mesh,
+            placed, and its own, mm, or null.
+        screen_fraction: its size over the view height at the review distance, or null
+            where tiny parts are off.
+        tiny: "coarsest" or "drop" where it was a tiny part, else null.
+    """
+
+    name: str
+    part: int
+    instances_before: int
+    instances_after: int
+    triangles_before: int
+    triangles_after: int
+    faces_before: int
+    faces_after: int
+    instance_of: str | None = None
+    instance_distance_mm: float | None = None
+    screen_fraction: float | None = None
+    tiny: Literal["coarsest", "drop"] | None = None
+
+
+@dataclass(frozen=True, kw_only=True)
+class SceneRecord(Record):
+    """The scene stage of one output (`prep.scene.stage`): its settings and what it removed.
+
+    Attributes:
+        hidden_removal: "off", "parts", "faces" or "triangles".
+        views: views rendered for hidden removal (the sphere's and the viewpoints'), 0 when off.
+        resolution: pixels per side of each view.
+        adjacency: rings of neighbours kept around what was seen.
+        instance_shapes: whether congruent parts were made instances of one mesh.
+        instanced_parts: prototypes now drawn through another's mesh.
+        tiny_parts: prototypes treated as tiny (coarsest level or dropped).
+        parts_removed: prototypes no node places any more, for any reason (instanced ones
+            included).
+        placements_removed: placements (nodes) removed, hidden or tiny.
+        faces_removed: B-rep faces with triangles before and none after, over the
+            prototypes still written.
+        triangles_before: triangles of the placed prototypes before the stage, each once.
+        triangles_after: triangles written, each prototype once.
+        triangles_drawn_before: triangles drawn before, every placement counted.
+        triangles_drawn_after: triangles drawn after, every placement counted.
+        seconds: the stage's wall time, s.
+        seconds_instancing: of which matching shapes, s.
+        seconds_visibility: of which rendering the views and removing, s.
+        parts: one entry per prototype.
+    """
+
+    hidden_removal: Literal["off", "parts", "faces", "triangles"]
+    views: int
+    resolution: int
+    adjacency: int
+    instance_shapes: bool
+    instanced_parts: int
+    tiny_parts: int
+    parts_removed: int
+    placements_removed: int
+    faces_removed: int
+    triangles_before: int
+    triangles_after: int
+    triangles_drawn_before: int
+    triangles_drawn_after: int
+    seconds: float
+    seconds_instancing: float
+    seconds_visibility: float
+    parts: tuple[ScenePart, ...]
+
+    @classmethod
+    def of(cls, *, settings, views: int, parts: tuple[ScenePart, ...], seconds: float,
+           seconds_instancing: float, seconds_visibility: float) -> SceneRecord:
+        """The record from the scene settings (`Settings.scene`) and the per-part rows."""
+        placed = [p for p in parts if p.instances_before > 0]
+        return cls(
+            hidden_removal=settings.hidden_removal, views=int(views), resolution=int(settings.resolution),
+            adjacency=int(settings.adjacency), instance_shapes=bool(settings.instance_shapes),
+            instanced_parts=sum(p.instance_of is not None for p in parts),
+            tiny_parts=sum(p.tiny is not None for p in parts),
+            parts_removed=sum(p.instances_after == 0 for p in placed),
+            # Instancing moves placements from one prototype to another, keeping their count.
+            placements_removed=int(sum(p.instances_before for p in parts) - sum(p.instances_after for p in parts)),
+            faces_removed=int(sum(p.faces_before - p.faces_after for p in placed if p.instances_after > 0)),
+            triangles_before=int(sum(p.triangles_before for p in placed)),
+            triangles_after=int(sum(p.triangles_after for p in parts if p.instances_after > 0)),
+            triangles_drawn_before=int(sum(p.triangles_before * p.instances_before for p in parts)),
+            triangles_drawn_after=int(sum(p.triangles_after * p.instances_after for p in parts)),
+            seconds=seconds, seconds_instancing=seconds_instancing, seconds_visibility=seconds_visibility,
+            parts=tuple(parts))
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -485,8 +592,8 @@ class FileReport(Record):
         preview: the preview PNG's path (preview_images), or null.
         format: "step" or "iges".
         unit: the file's length unit ("mm", "inch", ...); the data is in mm.
-        triangles: triangles written, each prototype once.
-        triangles_drawn: triangles drawn, every instance counted.
+        triangles: triangles written, each prototype once (after the scene stage).
+        triangles_drawn: triangles drawn, every instance counted (after the scene stage).
         max_deviation_mm: the worst prototype's largest measured deviation from the exact
             B-rep, mm (on the written mesh).
         p99_deviation_mm: the worst prototype's 99th percentile deviation, mm.
@@ -516,6 +623,7 @@ class FileReport(Record):
         preview_error: why the preview failed (only present then).
         partial: what the file lost on its way into OCCT, converted anyway because
             allow_partial is on (only present then).
+        scene: what the scene stage did (only present where it ran).
     """
 
     source: str
@@ -553,6 +661,7 @@ class FileReport(Record):
     cached: bool = False
     preview_error: str | None = field(default=None, metadata={OMIT_NONE: True})
     partial: PartialRecord | None = field(default=None, metadata={OMIT_NONE: True})
+    scene: SceneRecord | None = field(default=None, metadata={OMIT_NONE: True})
 
     @classmethod
     def of(cls, *, source: str, material: str | None, format: str, unit: str,
@@ -759,6 +868,36 @@ class Totals(Record):
 
 
 @dataclass(frozen=True, kw_only=True)
+class MergedScene(Record):
+    """OUT/scene.glb (`scene.merge`): every converted file's parts in one scene, with the
+    scene stage run over all of them at once (`prep.pipeline.merge_file`).
+
+    Attributes:
+        output: the merged glTF's path, or null where it failed.
+        status: "ok" or "failed".
+        error: why it failed (one line), or null.
+        sources: the input files whose parts it holds, in input order.
+        triangles: triangles written, each prototype once.
+        triangles_drawn: triangles drawn, every placement counted.
+        bytes: bytes written per kind of data; null where it failed.
+        scene: what the scene stage did; null where it failed.
+        seconds: wall time of the merge, the stage and the write, s.
+        cached: the last run's scene.glb, kept: no input, setting or prep changed.
+    """
+
+    output: str | None = None
+    status: Literal["ok", "failed"] = "ok"
+    error: str | None = None
+    sources: tuple[str, ...] = ()
+    triangles: int = 0
+    triangles_drawn: int = 0
+    bytes: ByteCounts | None = None
+    scene: SceneRecord | None = None
+    seconds: float = 0.0
+    cached: bool = False
+
+
+@dataclass(frozen=True, kw_only=True)
 class Report(Record):
     """report.json: a batch run.
 
@@ -770,12 +909,14 @@ class Report(Record):
         parts: one entry per input file, in input order, then one per skipped path.
         write_errors: files beside the outputs that could not be written (a cache record,
             report.html), one line each; only present when there are any (exit code 3).
+        scene: the merged scene of all files (scene.merge); only present then.
     """
 
     prep_version: str
     settings: dict[str, Any]
     totals: Totals
     parts: tuple[PartEntry, ...]
+    scene: MergedScene | None = field(default=None, metadata={OMIT_NONE: True})
     write_errors: tuple[str, ...] | None = field(default=None, metadata={OMIT_NONE: True})
 
 

@@ -1,6 +1,6 @@
 """The summary table a run prints: one row per input file, a total, and notes.
 
-In:  a report dict (report.json's content: `totals` and `parts`); an entry or total that
+In:  a report dict (report.json's content: `totals`, `parts` and a merged `scene`); an entry or total that
      lacks a key (an older or hand-edited report) shows "-" there.
 Out: the table as text, then one `note:` line per thing the table cannot show.
 Units: mm for deviations and open lengths, seconds.
@@ -47,6 +47,17 @@ def _cell(d: dict, key: str, fmt: str, shown: bool = True) -> str:
     return format(v, fmt)
 
 
+def _stage_line(stage: dict) -> str:
+    """What the scene stage did, in one line."""
+    parts = [f"scene stage (hidden removal {stage.get('hidden_removal')})",
+             f"triangles drawn {stage.get('triangles_drawn_before', 0):,} -> {stage.get('triangles_drawn_after', 0):,}"]
+    for key, words in (("placements_removed", "placements removed"), ("faces_removed", "faces removed"),
+                       ("instanced_parts", "parts instanced"), ("tiny_parts", "tiny parts")):
+        if stage.get(key):
+            parts.append(f"{stage[key]} {words}")
+    return ", ".join(parts)
+
+
 def _notes(report: dict) -> list[str]:
     """One line per thing the table cannot show: a bound that stopped sewing, an atlas
     that fell back to surface UVs, a mesher message (refinement stopped, faces unmeshed,
@@ -80,6 +91,19 @@ def _notes(report: dict) -> list[str]:
                 out.append(f"note: {who}: surface UVs instead of an atlas: {uv.get('fallback_reason')}")
             if m.get("message"):
                 out.append(f"note: {who}: {m['message']}")
+        stage = p.get("scene") or {}
+        if stage:
+            out.append(f"note: {name}: {_stage_line(stage)}")
+    merged = report.get("scene")
+    if isinstance(merged, dict):
+        if merged.get("status") == "ok":
+            stage = merged.get("scene") or {}
+            what = f"; {_stage_line(stage)}" if stage else ""
+            cached = " (cached)" if merged.get("cached") else ""
+            out.append(f"note: merged scene {Path(str(merged.get('output'))).name}{cached}: "
+                       f"{len(merged.get('sources') or [])} files, {merged.get('triangles', 0):,} triangles{what}")
+        else:
+            out.append(f"note: merged scene FAILED: {merged.get('error')}")
     out.extend(f"note: not validated: {why}" for why in sorted(skipped))
     out.extend(f"note: {why}" for why in report.get("write_errors") or [])
     return out

@@ -199,6 +199,8 @@ window.prepRender = async ({ url, size }) => {
         primitive: a.primitives ?? null,
         geometry: gi.id,
         materials: mats.map((m) => m.uuid),
+        // EXT_mesh_gpu_instancing becomes one InstancedMesh drawing `count` copies.
+        instances: o.isInstancedMesh ? o.count : 1,
       });
     });
     const matIds = new Map([...materials.keys()].map((u, i) => [u, i]));
