@@ -126,3 +126,33 @@ def test_a_directory_of_part_files_merges_into_one_scene(tmp_path, validator):
     # Each file's own output is the whole part, as without merging.
     assert (out / "gear_1.glb").is_file()
     assert_valid(validator, [out / "scene.glb"])
+    # A part changed: that file converts again, the others stand, the scene runs again.
+    shaft = (parts / "shaft_1.step").read_bytes()
+    (parts / "shaft_1.step").write_bytes(shaft.replace(b"'shaft_1'", b"'shaft_x'"))
+    assert main(["batch", str(parts), "-o", str(out), "--tolerance", str(TOLERANCE), "--merge", "-q",
+                 "--hidden-removal", "parts", "--instance-shapes"]) == 0
+    again = json.loads((out / "report.json").read_text())
+    assert [p["source"] for p in again["parts"] if not p["cached"]] == [str(parts / "shaft_1.step")]
+    assert not again["scene"]["cached"]
+    assert "shaft_x" in {p["name"] for p in again["scene"]["scene"]["parts"]}
+
+
+def test_many_copies_are_written_with_gpu_instancing(gearbox, tmp_path, validator):
+    from prep.gltf.read import mesh_instances, read_gltf
+    from prep.gltf.write import write_scene
+    from prep.scene import stage
+
+    full, _, _ = gearbox
+    scene, record = stage.run(full.scene, full.settings.with_options(instance_shapes=True, gpu_instancing_min=4),
+                              [m.tolerance_mm for m in full.report.meshes])
+    write_scene(scene, tmp_path / "gpu.glb")
+    doc, _ = read_glb(tmp_path / "gpu.glb")
+    assert "EXT_mesh_gpu_instancing" in doc["extensionsRequired"]
+    carriers = [n for n in doc["nodes"] if "EXT_mesh_gpu_instancing" in n.get("extensions", {})]
+    assert len(carriers) == 1 and doc["meshes"][carriers[0]["mesh"]]["name"] in BOLTS
+    # Eight bolts drawn from one node, where they stood.
+    g = read_gltf(tmp_path / "gpu.glb")
+    bolt_mesh = carriers[0]["mesh"]
+    assert sum(1 for _, m, _ in mesh_instances(g) if m == bolt_mesh) == 8
+    assert record.instanced_parts == 7
+    assert_valid(validator, [tmp_path / "gpu.glb"])

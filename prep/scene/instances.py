@@ -21,9 +21,14 @@ moved into place, so the file carries no instancing. Three stages, cheapest firs
      instead; the best candidates are refined by ICP against the member's surface;
   3. the check that decides: the symmetric Hausdorff distance, measured from vertices,
      triangle centroids and edge midpoints of each mesh to the other mesh's triangles
-     (point to triangle, not point to vertex), must be within the smaller of the two
-     tolerances, and every member triangle must have the colour and material of the
-     prototype triangle nearest to it.
+     (point to triangle, not point to vertex: exact closest points through a box
+     hierarchy, compiled with numba), must be within the smaller of the two tolerances,
+     and every member triangle must have the colour and material of the prototype
+     triangle nearest to it.
+Measured (tests/test_instances.py, a hex bolt at 0.05 mm): copies BRepMesh meshed alike
+match to round-off, others 0.002-0.016 mm apart. 50 moved copies of a 2.5 k-triangle bolt
+(0.008 mm) match in 2.8-4.6 s on a shared two-core machine, ~40 % of it closest-point
+queries, ~20 % building their trees.
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ from prep.mesh.edges import edge_stats
 # errors of a few degrees in the non-degenerate branch, which ICP absorbs.
 DEGENERATE_GAP = 0.05
 ANGLE_SAMPLES = 48        # turns about a free axis: 7.5 degrees apart, well inside ICP's reach
-SO3_SAMPLES = 1500        # rotations tried when all three moments are equal (~13 deg apart)
+SO3_SAMPLES = 1500        # rotations tried when all three moments are equal (~13 deg to the nearest)
 SCORE_POINTS = 120        # prototype points that rank the candidate rotations
 ICP_POINTS = 400          # prototype points that ICP refines with
 ICP_ITERATIONS = 20
@@ -83,9 +88,10 @@ class Match:
 # point. Not numpy over k-d tree candidates either (tried first): cylinder sides mesh into
 # long slivers whose centroids lie far from most of their points, so exact candidate sets
 # held tens of triangles per point and a check cost ~50 us a point; the tree's own
-# branch-and-bound needs no such bound and costs ~1-2 us a point.
+# branch-and-bound needs no such bound and costs ~1-2 us a point. Only the queries are
+# compiled: the tree is built in numpy, a level at a time.
 
-_LEAF = 4          # triangles per leaf of the hierarchy
+_LEAF = 2          # triangles (pieces) per leaf of the hierarchy: measured ~20 % faster than 4
 
 
 @njit(cache=True, nogil=True)
@@ -124,58 +130,54 @@ def _closest_on_triangle(px, py, pz, tv):
     return bx, by, bz
 
 
-@njit(cache=True, nogil=True)
-def _build_tree(verts):
-    """Bounding-box hierarchy over triangles verts ((m, 3, 3) mm), split at the median
-    centroid along the longest centroid extent. Returns per node box lo, hi ((N, 3) mm),
-    first child (N,) (the second is first + 1; -1 for a leaf), start and count (N,) into
-    `order`, the triangle permutation (m,)."""
-    m = verts.shape[0]
-    cent = (verts[:, 0, :] + verts[:, 1, :] + verts[:, 2, :]) / 3.0
+def _build_tree(verts: np.ndarray):
+    """Bounding-box hierarchy over triangles verts ((m, 3, 3) mm), built a level at a time
+    in numpy (compiled, it cost 7 s of compilation a process): every node of more than _LEAF triangles is
+    split at its median centroid along its longest centroid extent. Returns per node box
+    lo, hi ((N, 3) mm), first child (N,) (the second is first + 1; -1 for a leaf), start
+    and count (N,) into `order`, and `order` (m,), the triangle permutation."""
+    m = len(verts)
+    cent = verts.mean(axis=1)
     order = np.arange(m)
     cap = 2 * m + 1
-    lo = np.empty((cap, 3))
-    hi = np.empty((cap, 3))
     child = np.full(cap, -1, np.int64)
     start = np.zeros(cap, np.int64)
     count = np.zeros(cap, np.int64)
-    count[0] = m
-    n_nodes = 1
-    todo = [0]
-    while len(todo) > 0:
-        nd = todo.pop()
-        s, c = start[nd], count[nd]
-        cmin = np.full(3, np.inf)
-        cmax = np.full(3, -np.inf)
-        for k in range(3):
-            lo[nd, k] = np.inf
-            hi[nd, k] = -np.inf
-        for ii in range(s, s + c):
-            t = order[ii]
-            for k in range(3):
-                for v in range(3):
-                    lo[nd, k] = min(lo[nd, k], verts[t, v, k])
-                    hi[nd, k] = max(hi[nd, k], verts[t, v, k])
-                cmin[k] = min(cmin[k], cent[t, k])
-                cmax[k] = max(cmax[k], cent[t, k])
-        if c <= _LEAF:
-            continue
-        axis = np.argmax(cmax - cmin)
-        if cmax[axis] - cmin[axis] <= 0.0:
-            continue   # all centroids in one point: a leaf of more triangles
-        keys = np.empty(c)
-        for ii in range(c):
-            keys[ii] = cent[order[s + ii], axis]
-        order[s:s + c] = order[s:s + c][np.argsort(keys, kind="mergesort")]
-        half = c // 2
-        child[nd] = n_nodes
-        start[n_nodes], count[n_nodes] = s, half
-        start[n_nodes + 1], count[n_nodes + 1] = s + half, c - half
-        todo.append(n_nodes)
-        todo.append(n_nodes + 1)
-        n_nodes += 2
-    return lo[:n_nodes].copy(), hi[:n_nodes].copy(), child[:n_nodes].copy(), start[:n_nodes].copy(), \
-        count[:n_nodes].copy(), order
+    count[0], n_nodes = m, 1
+    # The current level as a partition of `order` into segments (node, start, count);
+    # leaves stay in it unsplit, so that the segments stay contiguous for reduceat.
+    seg_node, seg_start, seg_count = np.zeros(1, np.int64), np.zeros(1, np.int64), np.array([m])
+    levels = []
+    while True:
+        levels.append((seg_node, seg_start))
+        c = cent[order]
+        ext = np.maximum.reduceat(c, seg_start, axis=0) - np.minimum.reduceat(c, seg_start, axis=0)
+        split = (seg_count > _LEAF) & (ext.max(axis=1) > 0.0)
+        if not split.any():
+            break
+        seg = np.repeat(np.arange(len(seg_start)), seg_count)
+        key = np.where(split[seg], c[np.arange(m), np.argmax(ext, axis=1)[seg]], 0.0)
+        order = order[np.lexsort((key, seg))]     # sorted within each segment that splits
+        # Each splitting segment becomes its two halves, new nodes numbered in order.
+        k = np.flatnonzero(split)
+        first = n_nodes + 2 * np.arange(len(k))
+        child[seg_node[k]] = first
+        half = seg_count[k] // 2
+        start[first], count[first] = seg_start[k], half
+        start[first + 1], count[first + 1] = seg_start[k] + half, seg_count[k] - half
+        n_nodes += 2 * len(k)
+        reps = np.where(split, 2, 1)
+        pos = np.cumsum(reps) - reps                  # where each old segment's output starts
+        seg_node = np.repeat(seg_node, reps)
+        seg_node[pos[k]], seg_node[pos[k] + 1] = first, first + 1
+        seg_start, seg_count = start[seg_node], count[seg_node]
+    # Boxes over the final order: a node's triangles are the same set at every level.
+    lo, hi = np.empty((n_nodes, 3)), np.empty((n_nodes, 3))
+    tri_lo, tri_hi = verts.min(axis=1)[order], verts.max(axis=1)[order]
+    for nodes, starts in levels:
+        lo[nodes] = np.minimum.reduceat(tri_lo, starts, axis=0)
+        hi[nodes] = np.maximum.reduceat(tri_hi, starts, axis=0)
+    return lo, hi, child[:n_nodes].copy(), start[:n_nodes].copy(), count[:n_nodes].copy(), order
 
 
 @njit(cache=True, nogil=True)
@@ -329,6 +331,15 @@ class _Shape:
         self._samples = None
         self._sample_tree = None
         self.appearance = _appearance(part)
+        # Area per look: (colour keys, sorted) and their areas (mm^2), and the set of
+        # (colour, material) keys where the part has materials.
+        rgba, material = self.appearance
+        keys = [tuple(k) for k in np.round(np.nan_to_num(rgba, nan=-1.0), 4).tolist()]
+        looks = sorted(set(keys))
+        where = {k: i for i, k in enumerate(looks)}
+        self.looks = tuple(looks)
+        self.look_area = np.bincount([where[k] for k in keys], weights=area_t, minlength=len(looks))
+        self.look_materials = None if material is None else tuple(sorted(set(zip(keys, material.tolist()))))
 
     @property
     def tris(self) -> _Triangles:
@@ -408,23 +419,46 @@ def _compatible(shapes: list[_Shape]) -> np.ndarray:
     eps = np.maximum(tol[:, None], tol[None, :])          # the looser: this stage only prunes
     size = np.maximum(reach[:, None], reach[None, :])
     # Chords cut curved surfaces short by up to the tolerance: area and moments of two
-    # meshings drift apart in proportion to tolerance over size; the floor covers round-off.
-    rel = 0.002 + 20.0 * eps / size
+    # meshings drift apart in proportion to tolerance over size (more where features are
+    # thin: a wire of radius r loses ~eps / r of its area). Measured on the test bolt at
+    # 0.05 mm, 896 against 19892 triangles: area 0.075 %, moments' root 0.0034 mm, reach
+    # 0.0035 mm, volume 6.4 mm^3, some 30x inside these slacks. Too loose costs exact
+    # checks of look-alikes; too tight loses instancing, never correctness.
+    rel = 0.002 + 10.0 * eps / size
     amax = np.maximum(area[:, None], area[None, :])
     good = np.abs(area[:, None] - area[None, :]) <= rel * amax
-    good &= np.abs(reach[:, None] - reach[None, :]) <= 3.0 * eps + rel * size
+    good &= np.abs(reach[:, None] - reach[None, :]) <= 2.0 * eps + rel * size
     smax = np.maximum(sigma[:, None, :], sigma[None, :, :]).max(axis=2)
-    good &= (np.abs(sigma[:, None, :] - sigma[None, :, :]) <= (3.0 * eps + rel * smax)[:, :, None]).all(axis=2)
+    good &= (np.abs(sigma[:, None, :] - sigma[None, :, :]) <= (2.0 * eps + rel * smax)[:, :, None]).all(axis=2)
     # Half-extents along the axes, sorted: an undetermined axis may turn within its plane,
     # which moves an extent by up to the radius it sweeps, so these get the reach as slack
     # where the moments are close, and only the tolerance otherwise.
     gap = _min_gap(np.array([s.moments for s in sh]))
     loose = (gap[:, None] < 2 * DEGENERATE_GAP) | (gap[None, :] < 2 * DEGENERATE_GAP)
-    ext_slack = np.where(loose, size, 3.0 * eps + rel * size)
+    ext_slack = np.where(loose, size, 2.0 * eps + rel * size)
     good &= (np.abs(ext[:, None, :] - ext[None, :, :]) <= ext_slack[:, :, None]).all(axis=2)
-    both = closed[:, None] & closed[None, :]
+    shut = closed[:, None] & closed[None, :]
     dv = np.abs(volume[:, None] - volume[None, :])
-    good &= ~both | (dv <= 2.5 * eps * amax + rel * np.maximum(volume[:, None], volume[None, :]))
+    # Two closed meshes each within eps of one surface enclose volumes at most 2 eps A apart.
+    good &= ~shut | (dv <= 2.0 * eps * amax + rel * np.maximum(volume[:, None], volume[None, :]))
+    # Looks: the same colours (and materials, where both parts have them) over the same
+    # areas, up to the boundary shifts of another meshing; a recoloured copy stops here.
+    groups: dict = {}
+    for k, s in enumerate(sh):
+        groups.setdefault(s.looks, []).append(k)
+    same_look = np.zeros_like(good)
+    for members in groups.values():
+        pair = np.ix_(members, members)
+        areas = np.array([sh[k].look_area for k in members])          # (g, looks) mm^2
+        big = np.maximum(areas[:, None, :], areas[None, :, :])
+        # A look's area moves with the chords (rel) and with its boundary, by up to the
+        # tolerance along a perimeter of about 4 sqrt(area).
+        slack = rel[pair][:, :, None] * big + 4.0 * eps[pair][:, :, None] * np.sqrt(big)
+        same_look[pair] = (np.abs(areas[:, None, :] - areas[None, :, :]) <= slack).all(axis=2)
+    ids: dict = {}
+    mat = np.array([-1 if s.look_materials is None else ids.setdefault(s.look_materials, len(ids)) for s in sh])
+    both = (mat[:, None] >= 0) & (mat[None, :] >= 0)
+    good &= same_look & (~both | (mat[:, None] == mat[None, :]))
     out[np.ix_(idx, idx)] = good
     return out
 
@@ -583,6 +617,7 @@ def _try(p: _Shape, q: _Shape, mirrored: bool) -> tuple[np.ndarray, float] | Non
     score = d.reshape(len(rots), -1).mean(axis=1)
     src = p.subsample(ICP_POINTS)
     tried: list[int] = []
+    fits: list[np.ndarray] = []
     budget = CANDIDATES_TRIED
     for c in np.argsort(score, kind="stable"):
         if len(tried) >= budget:
@@ -592,6 +627,10 @@ def _try(p: _Shape, q: _Shape, mirrored: bool) -> tuple[np.ndarray, float] | Non
             continue
         tried.append(c)
         r, t = _icp(src, q.tris, rots[c], shifts[c], det_sign, settle_mm=1e-3 * tol)
+        # Two starts that converged to one fit need one check.
+        if fits and _angle(r, np.array(fits)).min() < math.radians(0.5):
+            continue
+        fits.append(r)
         if _directed(src @ r.T + t, q.tris, tol)[1] is None:   # a few points fail the check first
             continue
         there, _ = _directed(p.samples @ r.T + t, q.tris, tol)
