@@ -3,19 +3,37 @@
 # make samples: regenerate sample_cad/ from its script
 # make bench : install the bench extras (cascadio, matplotlib), run bench/*.py
 
+# PYTHON: the interpreter that creates .venv, 3.11 to 3.13 (make test PYTHON=python3.12).
+# PY is its former name. PYTHON is taken from the command line only, never from the
+# environment, where another tool may have exported it.
 PY      ?= python3.11
+PYTHON  := $(PY)
 VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
 .PHONY: run test samples clean bench
 
+# Run, not just looked up: a pyenv shim for a version that is not selected is on PATH
+# but fails.
 $(BIN)/python:
-	@command -v $(PY) >/dev/null 2>&1 || { echo "make: $(PY) not found; set PY=/path/to/python3.11"; exit 2; }
-	$(PY) -m venv $(VENV)
+	@$(PYTHON) -c '' >/dev/null 2>&1 || { echo "make: $(PYTHON) does not run; set PYTHON=/path/to/python3.11 (3.11 to 3.13)"; exit 2; }
+	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-$(STAMP): $(BIN)/python pyproject.toml
+# An interpreter named on the command line must be the one .venv was made with: make
+# would otherwise go on quietly in the old one. Switching means removing .venv.
+.PHONY: python-check
+python-check:
+ifneq ($(filter command line,$(origin PYTHON) $(origin PY)),)
+	@if [ -x $(BIN)/python ]; then \
+	  want=$$($(PYTHON) -c 'import sys; print("%d.%d" % sys.version_info[:2])') || exit 2; \
+	  have=$$($(BIN)/python -c 'import sys; print("%d.%d" % sys.version_info[:2])'); \
+	  test "$$want" = "$$have" || { echo "make: $(VENV) has Python $$have, PYTHON=$(PYTHON) is $$want; remove $(VENV) to switch"; exit 2; }; \
+	fi
+endif
+
+$(STAMP): $(BIN)/python pyproject.toml | python-check
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@
 

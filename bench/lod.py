@@ -18,7 +18,8 @@ outer edge or a UV seam wander shows gaps against its neighbours):
   * fast-simplification 0.2.0 `simplify(preserve_border=True)`; vertices move (quadric
     placement), so each output vertex takes the UV of an input vertex collapsed into it
     (`replay_simplification`'s mapping).
-  * meshoptimizer `simplify(options=SIMPLIFY_LOCK_BORDER, target_error=1)`: keeps the
+  * meshoptimizer (through almeshopt 0.1.12, the wrapper prep uses: wheels for Python 3.11
+    to 3.13) `simplify(options=SIMPLIFY_LOCK_BORDER, target_error=1)`: keeps the
     input vertices (indices only), so UVs come along unchanged; target_error 1 (relative
     to the mesh extent) lets the triangle count decide.
   * pymeshlab `meshing_decimation_quadric_edge_collapse(preserveboundary=True,
@@ -145,14 +146,13 @@ def run_fast_simplification(pos, tri, uv, ratio):
 
 
 def run_meshoptimizer(pos, tri, uv, ratio):
-    import meshoptimizer as mo
+    import almeshopt
 
     idx = tri.reshape(-1).astype(np.uint32)
-    dest = np.zeros_like(idx)
     target = max(3, int(len(idx) * ratio) // 3 * 3)
-    n = mo.simplify(dest, idx, pos.astype(np.float32), target_index_count=target, target_error=1.0,
-                    options=mo.SIMPLIFY_LOCK_BORDER)
-    t = dest[:n].reshape(-1, 3).astype(np.int64)
+    kept, _ = almeshopt.simplify(idx, np.ascontiguousarray(pos.astype(np.float32)), target,
+                                 target_error=1.0, options=almeshopt.SIMPLIFY_LOCK_BORDER)
+    t = kept.reshape(-1, 3).astype(np.int64)
     return pos, t, uv
 
 

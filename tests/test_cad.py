@@ -426,3 +426,31 @@ def test_find_cad_files(tmp_path):
     assert set(rel) == {"top.step", "a/UPPER.STEP", "a/b/deep.igs", "a/b/x.Iges", "a/model.STP",
                         "a/readme.txt"}  # a named file is taken whatever its extension
     assert len(rel) == len(set(rel))
+
+
+def test_reading_does_not_depend_on_xcaf_auto_naming():
+    """XCAF's auto-naming is a process-wide switch; code in the same process (the sample
+    writer) turns it off. The reader gives the same names either way, leaves the switch
+    as it found it, and does not crash: with it off, gmsh/presse_asm.step used to crash
+    the process in the name lookup (run in a child here, so a crash fails this test only)."""
+    import subprocess
+    import sys
+
+    from conftest import CORPUS
+    from OCP.XCAFDoc import XCAFDoc_ShapeTool
+
+    names = [p.name for p in read_cad(WHEELS).prototypes]
+    XCAFDoc_ShapeTool.SetAutoNaming_s(False)
+    try:
+        assert [p.name for p in read_cad(WHEELS).prototypes] == names
+        assert XCAFDoc_ShapeTool.AutoNaming_s() is False
+    finally:
+        XCAFDoc_ShapeTool.SetAutoNaming_s(True)
+    press = CORPUS / "gmsh" / "presse_asm.step"
+    if not press.is_file():
+        pytest.skip("../shared/cad_corpus not found: the presse_asm case needs the corpus")
+    code = ("from OCP.XCAFDoc import XCAFDoc_ShapeTool; XCAFDoc_ShapeTool.SetAutoNaming_s(False); "
+            "from prep.kernel.read import read_cad; "
+            f"print(len(read_cad({str(press)!r}).prototypes))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and int(r.stdout.split()[-1]) > 10, (r.returncode, r.stderr[-500:])

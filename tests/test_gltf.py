@@ -218,12 +218,27 @@ def check_geometry(path, scene, tol_mm=1e-4):
             corners = pos[idx]
             corners_mm = ((world_m[:3, :3] @ corners.T).T + world_m[:3, 3]) * 1000.0
             assert corners_mm.shape == expected.shape
-            err = float(np.abs(corners_mm - expected).max()) if len(expected) else 0.0
+            err = _triangle_set_error(corners_mm.reshape(-1, 9), expected.reshape(-1, 9))
             worst = max(worst, err)
             n_tris += len(idx) // 3
         assert n_tris == int(keep.sum())
     assert worst < tol_mm, worst
     return worst
+
+
+def _triangle_set_error(got: np.ndarray, want: np.ndarray) -> float:
+    """The largest corner coordinate error (mm) between two sets of triangles, (T, 9) each
+    (three corners in order), in whatever order each set lists them: every triangle of
+    each is paired with the nearest of the other by the largest of its nine coordinate
+    differences, so a triangle comes back only with its corners in their order (winding).
+    The writer puts a primitive's triangles in vertex-cache order, not the part's."""
+    from scipy.spatial import cKDTree
+
+    if not len(want):
+        return 0.0
+    there = cKDTree(want).query(got, p=np.inf)[0].max()
+    back = cKDTree(got).query(want, p=np.inf)[0].max()
+    return float(max(there, back))
 
 
 # --------------------------------------------------------------------------- tests: writer

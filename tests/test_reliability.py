@@ -64,6 +64,14 @@ def _workers(batch_pid: int) -> list[int]:
     return [p["pid"] for p in processes() if p["ppid"] == batch_pid and b"spawn_main" in p["cmdline"]]
 
 
+def _has_loaded(pid: int, name: bytes) -> bool:
+    """Whether process `pid` has a shared object whose path holds `name` mapped."""
+    try:
+        return name in Path(f"/proc/{pid}/maps").read_bytes()
+    except OSError:
+        return False
+
+
 def _wait_for(predicate, timeout: float, step: float = 0.1):
     end = time.monotonic() + timeout
     while time.monotonic() < end:
@@ -234,7 +242,11 @@ def _state(pid: int) -> str:
 def test_a_crash_names_its_signal(tmp_path):
     proc = _start(["batch", str(WHEELS), "-o", str(tmp_path / "out"), *SLOW, "-q"], tmp_path)
     workers = _wait_for(lambda: _workers(proc.pid), 30)
-    time.sleep(1)
+    # Once the worker has OCCT loaded it is converting (it said it is up before that): a
+    # fixed sleep was too short on a loaded machine, and the crash then read as a worker
+    # that could not start.
+    assert _wait_for(lambda: _has_loaded(workers[0], b"OCP"), 120)
+    time.sleep(0.5)
     os.kill(workers[0], signal.SIGSEGV)  # what OCCT does to a worker on some broken files
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == EXIT_PART_FAILED

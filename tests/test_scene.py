@@ -173,23 +173,25 @@ CORPUS_ASSEMBLIES = ("occt/as1-oc-214-mat.stp", "occt/as1_motor.step", "occt/trj
 @pytest.mark.parametrize("name", CORPUS_ASSEMBLIES)
 def test_corpus_assemblies_keep_every_visible_part(name, tmp_path, validator):
     """Hidden removal by parts at the default views and resolution, on assemblies it was
-    never tuned on: what it removes changes no picture from 64 other views by more than
-    0.1% of pixels, and the file still validates."""
+    never tuned on, through `prep batch` (each file in a worker, as users run it: an
+    OCCT crash on one corpus file must not take the test process): what it removes
+    changes no picture from 64 other views by more than 0.1% of pixels, and the file
+    still validates."""
     from conftest import CORPUS, corpus_missing
 
     if corpus_missing():
         pytest.skip(corpus_missing())
-    import prep
-    from prep.gltf.write import write_scene
-    from prep.scene import stage
+    from prep.cli import main
     from prep.scene.compare import view_differences
 
-    full = prep.convert(CORPUS / name, chord_tolerance_rel=0.002, lods=[])
-    full.save(tmp_path / "full.glb")
-    scene, record = stage.run(full.scene, full.settings.with_options(hidden_removal="parts"),
-                              [m.tolerance_mm for m in full.report.meshes])
-    write_scene(scene, tmp_path / "parts.glb")
-    assert record.triangles_drawn_after <= record.triangles_drawn_before
-    diff = view_differences(tmp_path / "full.glb", tmp_path / "parts.glb", views=64, size=160)
-    assert diff.max() <= 0.001, (diff.max(), record.placements_removed)
-    assert_valid(validator, [tmp_path / "parts.glb"])
+    src = CORPUS / name
+    for out, flags in (("full", []), ("parts", ["--hidden-removal", "parts"])):
+        assert main(["batch", str(src), "-o", str(tmp_path / out), "--tolerance-rel", "0.002", "-q", *flags]) == 0
+    glb = f"{src.stem}.glb"
+    report = json.loads((tmp_path / "parts" / "report.json").read_text())["parts"][0]
+    record = report["scene"]
+    assert record["hidden_removal"] == "parts" and record["views"] == 128
+    assert report["triangles_drawn"] == record["triangles_drawn_after"] <= record["triangles_drawn_before"]
+    diff = view_differences(tmp_path / "full" / glb, tmp_path / "parts" / glb, views=64, size=160)
+    assert diff.max() <= 0.001, (diff.max(), record["placements_removed"])
+    assert_valid(validator, [tmp_path / "parts" / glb])

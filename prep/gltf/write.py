@@ -50,6 +50,13 @@ Layout of the file:
     aligned buffer view of the one buffer. With `scene.deviation_attribute`, also
     _DEVIATION (float32 SCALAR, mm: per vertex the largest `Part.triangle_deviation` of the
     primitive's triangles there, -1 where none was measured); the levels leave it out.
+  * vertex order for the GPU (meshoptimizer, through almeshopt): each primitive's triangles
+    in vertex-cache order (`optimize_vertex_cache`; about 0.66-0.72 vertex-cache misses per
+    triangle, 16-entry FIFO, on the samples' smooth parts, from 1.1-1.9 in the mesher's
+    order), each triangle's corners as the part has them, then its vertices numbered in
+    the order those triangles first use them (`optimize_vertex_fetch_remap`). A level of
+    detail keeps the full primitive's vertices and numbering; its own triangles are put
+    in vertex-cache order alone.
   * materials: the core pbrMetallicRoughness fallback always; KHR_materials_clearcoat,
     _anisotropy, _ior, _transmission and KHR_texture_transform where a preset uses them;
     PREP_materials_shading (prep/schema/) for prep's renderer. All in extensionsUsed, none
@@ -138,7 +145,8 @@ class MeshLayout:
         origin_mm: (3,) float64, mm, part frame: the offset subtracted from the positions
             before they are written in metres (POSITION = (p - origin_mm) * 0.001).
         triangles: (T,) int64 indices into `Part.triangles` in the written order: primitive
-            0's triangles first, each primitive's in its index order, degenerate ones left out.
+            0's triangles first, each primitive's in its index order (the vertex-cache
+            order, not the part's), degenerate ones left out.
     """
 
     mesh: int
@@ -569,7 +577,8 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     """Add the mesh of `part` and one mesh per level in `lods` (Parts over the same
     vertices, `prep.mesh.lod`); return (mesh index or None, origin mm, the levels' mesh
     indices, the written triangles as `MeshLayout.triangles` holds them). A level's
-    primitives reuse the full mesh's vertex accessors: it adds only an index buffer."""
+    primitives reuse the full mesh's vertex accessors: it adds only an index buffer.
+    Triangles and vertices go in the GPU's order (the module docstring's "vertex order")."""
     tris = np.asarray(part.triangles, dtype=np.int64)
     tri_face = np.asarray(part.triangle_face)
     n_vertices = len(part.positions)
@@ -606,18 +615,27 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     bounds = np.searchsorted(by_rank[order], np.arange(len(appearance) + 1))
     remap = np.empty(n_vertices, dtype=np.int64)
     primitives = []
-    by_group: dict[int, tuple[dict, np.ndarray]] = {}  # group -> (primitive, its vertices)
+    # group -> (primitive, its part vertices sorted, their primitive-local numbers)
+    by_group: dict[int, tuple[dict, np.ndarray, np.ndarray]] = {}
     written = np.flatnonzero(keep)[order]  # part triangle of each written one, in file order
     for r, g in enumerate(appearance):
-        sub = tris[order[bounds[r]:bounds[r + 1]]]
+        rows = slice(bounds[r], bounds[r + 1])
+        sub = tris[order[rows]]
         in_use[:] = False
         in_use[sub.reshape(-1)] = True
         used = np.flatnonzero(in_use)
         remap[used] = np.arange(len(used))
         local = remap[sub]
-        p_mm = positions[used]
+        cache = _vertex_cache_order(local, len(used))
+        written[rows] = written[rows][cache]  # MeshLayout and _DEVIATION follow the new order
+        local = local[cache]
+        fetch = _first_use_numbers(local, len(used))
+        local = fetch[local]
+        vertices = np.empty_like(used)  # part vertex of each primitive vertex, first use first
+        vertices[fetch] = used
+        p_mm = positions[vertices]
         pos = ((p_mm - origin) * MM_TO_M).astype("<f4")
-        nrm = _unit_normals(np.asarray(part.normals)[used], p_mm, local)
+        nrm = _unit_normals(np.asarray(part.normals)[vertices], p_mm, local)
         idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
         rgba = tuple(_f32_float(v) for v in keys[g][:4])
         preset = None if keys[g][4] < 0 else materials[int(keys[g][4])]
@@ -631,15 +649,15 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
             "NORMAL": b.add_accessor(nrm, codes.ARRAY_BUFFER, "NORMAL"),
         }
         if part.texcoord is not None and (want is None or want.texcoord):
-            uv = np.asarray(part.texcoord, dtype=np.float64)[used]
+            uv = np.asarray(part.texcoord, dtype=np.float64)[vertices]
             if not np.isfinite(uv).all():
                 raise PrepError(f"part {part.name!r} has non-finite texture coordinates")
             attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), codes.ARRAY_BUFFER, "TEXCOORD_0")
         if part.tangent is not None and (want is None or want.tangent):
-            attributes["TANGENT"] = b.add_accessor(_tangents(np.asarray(part.tangent)[used], nrm),
+            attributes["TANGENT"] = b.add_accessor(_tangents(np.asarray(part.tangent)[vertices], nrm),
                                                    codes.ARRAY_BUFFER, "TANGENT")
         if b.deviation and part.triangle_deviation is not None:
-            dev = np.asarray(part.triangle_deviation)[written[bounds[r]:bounds[r + 1]]]
+            dev = np.asarray(part.triangle_deviation)[written[rows]]
             attributes[DEVIATION] = b.add_accessor(_vertex_deviation(dev, local, len(used)),
                                                    codes.ARRAY_BUFFER, DEVIATION)
         primitives.append({
@@ -647,7 +665,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
             "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices"),
             "material": b.material(rgba, preset, double_sided),
         })
-        by_group[int(g)] = (primitives[-1], used)
+        by_group[int(g)] = (primitives[-1], used, fetch)
     mesh: dict = {"primitives": primitives}
     if part.name:
         mesh["name"] = part.name
@@ -665,9 +683,13 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
             sub = lod_tris[lod_group == g]
             if not len(sub):
                 continue
-            prim, used = by_group[int(g)]
-            local = np.searchsorted(used, sub)  # a level only uses its group's vertices
-            assert (used[local] == sub).all(), "a level uses a vertex its group does not"
+            prim, used, fetch = by_group[int(g)]
+            at = np.searchsorted(used, sub)  # a level only uses its group's vertices
+            assert (used[at] == sub).all(), "a level uses a vertex its group does not"
+            local = fetch[at]
+            # The vertices stay in the full mesh's order (they are shared); only the level's
+            # own triangles are ordered for the cache.
+            local = local[_vertex_cache_order(local, len(used))]
             idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
             # _DEVIATION tells of the full mesh's triangles, not of the level's: left out.
             shared = {k: v for k, v in prim["attributes"].items() if k != DEVIATION}
@@ -709,6 +731,45 @@ def _nondegenerate(tris: np.ndarray) -> np.ndarray:
     """(m,) bool: triangles with three distinct indices (the others render nothing, and the
     validator notes them)."""
     return (tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])
+
+
+def _vertex_cache_order(local: np.ndarray, n: int) -> np.ndarray:
+    """(k,) int64 permutation of `local`'s (k, 3) triangles (indices < `n`) into the order
+    meshoptimizer's vertex-cache optimiser gives (`optimize_vertex_cache`, tuned for a
+    16-entry cache); each triangle keeps its corners, so its winding, as they were."""
+    import almeshopt
+
+    if not len(local):
+        return np.zeros(0, dtype=np.int64)
+    out = almeshopt.optimize_vertex_cache(np.ascontiguousarray(local.reshape(-1), dtype=np.uint32), n)
+    out = out.reshape(-1, 3).astype(np.int64)
+    # The optimiser returns triangles, not their permutation, which MeshLayout and
+    # _DEVIATION need: pair equal triples through one stable sort of each side, so that
+    # copies of one triangle keep their relative order and the result is reproducible.
+    perm = np.empty(len(local), dtype=np.int64)
+    perm[_triple_order(out, n)] = _triple_order(local, n)
+    # meshoptimizer copies each triangle's corners as they are; were that to change, the
+    # writer must not pass off a rotated triangle as the part's.
+    assert (local[perm] == out).all(), "the vertex-cache optimiser changed the triangles"
+    return perm
+
+
+def _triple_order(tris: np.ndarray, n: int) -> np.ndarray:
+    """Stable argsort of (k, 3) int64 triples (values < `n`) by (first, second, third)."""
+    if n < 2**21:  # n**3 < 2**63: one int64 key, about twice as fast as lexsort
+        return np.argsort((tris[:, 0] * n + tris[:, 1]) * n + tris[:, 2], kind="stable")
+    return np.lexsort((tris[:, 2], tris[:, 1], tris[:, 0]))
+
+
+def _first_use_numbers(local: np.ndarray, n: int) -> np.ndarray:
+    """(n,) int64: the new number of each of the `n` vertices, in the order `local`'s (k, 3)
+    triangles first use them (meshoptimizer's vertex-fetch remap); each must be used."""
+    import almeshopt
+
+    fetch, unique = almeshopt.optimize_vertex_fetch_remap(
+        np.ascontiguousarray(local.reshape(-1), dtype=np.uint32), n)
+    assert unique == n, f"{n - unique} of a primitive's vertices are unused"
+    return fetch.astype(np.int64)
 
 
 def _face_colors(part: Part) -> np.ndarray:

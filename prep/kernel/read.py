@@ -393,6 +393,8 @@ def decode_name(raw: str, codepage: str = "auto") -> str:
 
 
 def _label_name(label: TDF_Label, codepage: str) -> str:
+    if label.IsNull():  # a reference XCAF could not resolve: FindAttribute would crash
+        return ""
     attr = TDataStd_Name()
     if label.FindAttribute(TDataStd_Name.GetID_s(), attr):
         return decode_name(attr.Get().ToExtString(), codepage).strip()
@@ -435,12 +437,22 @@ def read_cad(path: str | os.PathLike, *, codepage: str = "auto", allow_partial: 
     is refused before the transfer, which can crash OCCT on such data (seen: a segfault
     on a STEP file with four bytes changed).
     """
-    path = str(path)
+    # XCAF's auto-naming is process-wide (XCAFDoc_ShapeTool::SetAutoNaming): other code in
+    # the process may have turned it off (sample_cad/make_samples.py does, to write exact
+    # names), and with it off reading gmsh/presse_asm.step crashed in the name lookup. Read
+    # as OCCT's default has it, so names never depend on what ran before; then put it back.
+    before = XCAFDoc_ShapeTool.AutoNaming_s()
+    XCAFDoc_ShapeTool.SetAutoNaming_s(True)
+    try:
+        return _read_cad(str(path), codepage, allow_partial)
+    finally:
+        XCAFDoc_ShapeTool.SetAutoNaming_s(before)
+
+
+def _read_cad(path: str, codepage: str, allow_partial: bool) -> CadModel:
     fmt = sniff_format(path)
     if fmt == "gzip":
         return _read_gzip(path, codepage, allow_partial)
-
-    doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
 
     doc = TDocStd_Document(TCollection_ExtendedString("MDTV-XCAF"))
     # Work in mm whatever the file says: OCCT scales on transfer to the document's unit.

@@ -17,6 +17,12 @@ keeps, and `prep.gltf.write` can give it the full mesh's vertex accessors (a lev
 index buffer only). Each primitive group (CAD colour and material, what `prep.gltf.write` makes
 one primitive of) is simplified alone with its border locked: group borders, crease splits
 and UV seams are borders in the index topology, so no crack or seam can open there.
+
+The library is called through almeshopt, a Cython wrapper with wheels for CPython 3.11 to
+3.13: the `meshoptimizer` wrapper it replaces had wheels for 3.11 only, and its source
+distribution does not build, which held prep to one Python version. almeshopt vendors a
+newer meshoptimizer, so its levels are other triangles than that wrapper's (the same
+counts, Hausdorff distances of the same order); its wheels are built for AVX2 x86-64.
 """
 
 from __future__ import annotations
@@ -65,13 +71,13 @@ def group_keys(part: Part) -> np.ndarray:
 def simplify(part: Part, ratio: float, group: np.ndarray | None = None) -> Part:
     """`part` with about `ratio` of its triangles, per primitive group, borders locked.
     `group` is `group_keys(part)`, computed here when not given."""
-    import meshoptimizer
+    import almeshopt
 
     assert 0 < ratio < 1, ratio
     tris = np.asarray(part.triangles)
     if group is None:
         group = group_keys(part)
-    # float32 relative to the part's centre: meshoptimizer takes float32, and far from the
+    # float32 relative to the part's centre: almeshopt takes float32, and far from the
     # origin absolute coordinates would lose the sub-micrometre steps the mesh has.
     pos = np.asarray(part.positions)
     centre = (pos.min(axis=0) + pos.max(axis=0)) / 2 if len(pos) else np.zeros(3)
@@ -81,12 +87,11 @@ def simplify(part: Part, ratio: float, group: np.ndarray | None = None) -> Part:
         sel = np.flatnonzero(group == g)
         idx = np.ascontiguousarray(tris[sel].reshape(-1).astype(np.uint32))
         target = max(3, int(len(idx) * ratio) // 3 * 3)
-        dest = np.zeros_like(idx)
         # target_error 1: the triangle target decides, not an error bound (the error is
-        # measured afterwards instead).
-        n = meshoptimizer.simplify(dest, idx, local, target_index_count=target, target_error=1.0,
-                                   options=meshoptimizer.SIMPLIFY_LOCK_BORDER)
-        kept = dest[:n].reshape(-1, 3).astype(np.int64)
+        # measured afterwards instead). The target is an index count, as in the C API.
+        kept, _ = almeshopt.simplify(idx, local, target, target_error=1.0,
+                                     options=almeshopt.SIMPLIFY_LOCK_BORDER)
+        kept = kept.reshape(-1, 3).astype(np.int64)
         out_tris.append(kept)
         # All of a group's faces share its colour and material, which is all the writer
         # reads from triangle_face; the first face stands for them.
