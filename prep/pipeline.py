@@ -392,7 +392,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
         index, materials = material_index(m.presets, materials)
         parts.append(dataclasses.replace(m.part, face_material=index))
     nodes, roots = model.nodes, model.roots
-    scene_record, t_scene = None, 0.0
+    scene_record, t_scene, gpu_instancing_min = None, 0.0, 0
     if run_scene_stage(settings):
         from prep.scene import stage
 
@@ -401,6 +401,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
             Scene(source, nodes, roots, tuple(parts), materials=materials), settings,
             [m.mesh.tolerance_mm for m in meshed])
         parts, nodes, roots = list(staged.parts), staged.nodes, staged.roots
+        gpu_instancing_min = staged.gpu_instancing_min
         t_scene = time.perf_counter() - t_s
     placed = ({n.part for n in nodes if n.part is not None} if scene_record is not None
               else set(range(len(parts))))
@@ -447,7 +448,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
                   # Open surfaces show their back; closed solids never do (culling).
                   double_sided=tuple(r.open_edges > 0 for r in records),
                   deviation_attribute=settings.delivery.deviation_attribute,
-                  **_gpu_instancing(settings, scene_record))
+                  gpu_instancing_min=gpu_instancing_min)
     stages = StageSeconds(read=read.seconds, sew=sew_seconds, mesh=t_mesh, measure=t_measure, weld=t_weld,
                           uv=t_uv, lod=t_lod, scene=t_scene)
     report = FileReport.of(source=source, material=settings.materials.material, format=model.format,
@@ -468,12 +469,6 @@ def run_scene_stage(settings) -> bool:
 
     return active(settings.scene) and not settings.scene.merge
 
-
-def _gpu_instancing(settings, record) -> dict:
-    """The Scene field for EXT_mesh_gpu_instancing, where the stage ran and asks for it."""
-    if record is None or not settings.scene.gpu_instancing_min:
-        return {}
-    return {"gpu_instancing_min": int(settings.scene.gpu_instancing_min)}
 
 
 def write_output(scene, report, output: str, fmt: str, *, report_3d: bool = False):

@@ -83,11 +83,13 @@ def run(scene: Scene, settings, tolerances_mm, *, lods: tuple = ()):
 
         used = sorted({p for _, p, _ in placements(scene)})
         sub = [parts[k] for k in used]
+        moved = {}  # member -> (prototype, matrix): the nodes re-pointed in one pass below
         for m in find_matches(sub, [float(tolerances_mm[k]) for k in used], allow_mirror=s.allow_mirror):
             proto, member = used[m.prototype], used[m.member]
             instance_of[member], distance[member] = proto, float(m.distance_mm)
-            nodes = [dataclasses.replace(nd, part=proto, matrix=np.asarray(nd.matrix) @ m.matrix)
-                     if nd.part == member else nd for nd in nodes]
+            moved[member] = (proto, m.matrix)
+        nodes = [dataclasses.replace(nd, part=moved[nd.part][0], matrix=np.asarray(nd.matrix) @ moved[nd.part][1])
+                 if nd.part in moved else nd for nd in nodes]
     t_instancing = time.perf_counter() - t_i
 
     scene = dataclasses.replace(scene, nodes=tuple(nodes))
@@ -133,7 +135,7 @@ def run(scene: Scene, settings, tolerances_mm, *, lods: tuple = ()):
 
     scene = dataclasses.replace(scene, parts=tuple(parts),
                                 part_lods=tuple(part_lods) if any(part_lods) else ())
-    if s.gpu_instancing_min > 0 and "gpu_instancing_min" in {f.name for f in dataclasses.fields(Scene)}:
+    if s.gpu_instancing_min > 0:
         scene = dataclasses.replace(scene, gpu_instancing_min=int(s.gpu_instancing_min))
     after_places = _place_counts(scene, n)
     rows = []
