@@ -1,13 +1,17 @@
 """Delivery size and GPU friendliness: prep's GLBs against gltfpack -cc on the same geometry.
 
 In:  the samples and up to 10 corpus parts (../shared/cad_corpus, where it is there), each
-     converted by prep at --tolerance mm with no levels of detail; gltfpack 1.3 from npm
-     (`npm ci --prefix bench`, bench/package.json pins it), run on prep's own GLB with
-     -cc (quantization and meshopt compression at its highest level).
-Out: a table on stdout, per file: triangles, prep's bytes and bytes per triangle,
-     gltfpack's, their ratio, and the worst vertex-cache misses per triangle over prep's
-     primitives (a 16-entry FIFO, simulated here); bench/results/delivery.json.
-Units: bytes, triangles, misses per triangle.
+     converted by prep at --tolerance mm with no levels of detail and written three ways
+     (float32, quantized, quantized + meshopt); gltfpack 1.3 from npm (`npm ci --prefix
+     bench`, bench/package.json pins it), run with -cc (quantization and meshopt
+     compression at its highest level) on prep's float32 GLB, alone and with -kv (which
+     keeps the attributes prep's materials use and gltfpack's core material does not).
+Out: a table on stdout, per file: triangles; bytes per triangle of prep's three files and
+     gltfpack's; prep meshopt / gltfpack; the worst vertex-cache misses per triangle over
+     prep's primitives (a 16-entry FIFO, simulated here); prep's max deviation as written
+     (quantization included) against the tolerance; how far gltfpack's quantization moved
+     vertices (nearest-vertex distance to prep's float32 file). bench/results/delivery.json.
+Units: bytes, triangles, misses per triangle, mm.
 
 Run: npm ci --prefix bench && .venv/bin/python bench/delivery.py [--tolerance MM]
 """
@@ -71,6 +75,35 @@ def worst_acmr(path: Path) -> float:
     return worst
 
 
+def world_points(path: Path) -> np.ndarray:
+    """(n, 3) float64 metres: every vertex of the file's meshes placed by each node that
+    draws it, decoded by prep's reader (which reads quantized and meshopt-coded data)."""
+    sys.path.insert(0, str(ROOT))
+    from prep.gltf.read import mesh_instances, read_gltf
+
+    g = read_gltf(path)
+    out = []
+    for _, mesh, world in mesh_instances(g):
+        for prim in g.document["meshes"][mesh]["primitives"]:
+            p = np.asarray(g.accessors[prim["attributes"]["POSITION"]], dtype=np.float64)
+            out.append(p @ world[:3, :3].T + world[:3, 3])
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def moved_mm(plain: Path, other: Path) -> float:
+    """The largest distance from a vertex of `other` to the nearest vertex of `plain` (prep's
+    float32 file of the same geometry), mm: what a tool's quantization moved vertices by."""
+    from scipy.spatial import cKDTree
+
+    a, b = world_points(plain), world_points(other)
+    if not len(a) or not len(b):
+        return float("nan")
+    return float(cKDTree(a).query(b)[0].max() * 1000.0)
+
+
+VARIANTS = {"float": ["--no-quantize"], "quantized": [], "meshopt": ["--compress", "meshopt"]}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--tolerance", type=float, default=0.1)
@@ -83,61 +116,83 @@ def main(argv=None) -> int:
     import prep
 
     rows = []
-    print(f"{'file':26} {'triangles':>10} {'prep B':>10} {'B/tri':>7} {'gltfpack B':>11} {'B/tri':>7} "
-          f"{'ratio':>6} {'ACMR':>6}")
+    print(f"{'file':26} {'triangles':>10} {'float B/t':>9} {'quant B/t':>9} {'meshopt B/t':>11} "
+          f"{'gltfpack B/t':>12} {'-kv B/t':>8} {'ratio':>6} {'r -kv':>6} {'ACMR':>6} {'dev mm':>7} {'tol':>5} "
+          f"{'gp moved mm':>11}")
     with tempfile.TemporaryDirectory() as tmp:
         for path in FILES:
             if not path.is_file():
                 continue
             t0 = time.perf_counter()
-            c = prep.convert(path, chord_tolerance_mm=args.tolerance, lods=[])
-            ours = Path(tmp) / "prep.glb"
-            report = c.save(ours)
+            row = dict(file=path.name, tolerance_mm=args.tolerance)
+            files = {}
+            for variant, flags in VARIANTS.items():
+                quantize = "--no-quantize" not in flags
+                compress = "meshopt" if "meshopt" in flags else "none"
+                c = prep.convert(path, chord_tolerance_mm=args.tolerance, lods=[], quantize=quantize,
+                                 compress=compress)
+                files[variant] = Path(tmp) / f"prep-{variant}.glb"
+                report = c.save(files[variant])
+                row[f"{variant}_bytes"] = files[variant].stat().st_size
+                row[f"{variant}_max_deviation_mm"] = report.max_deviation_mm
+                row[f"{variant}_guarantee"] = report.guarantee
+                row["triangles"] = report.triangles
             theirs = Path(tmp) / "gltfpack.glb"
-            r = subprocess.run([str(GLTFPACK), "-i", str(ours), "-o", str(theirs), "-cc"], capture_output=True,
-                               text=True, timeout=600)
-            if r.returncode != 0:
-                print(f"{path.name}: gltfpack failed: {r.stderr.strip()[:200]}", file=sys.stderr)
+            kept = Path(tmp) / "gltfpack-kv.glb"
+            failed = False
+            # -cc alone drops what its core material does not use (prep's tangents, the paint's
+            # texture coordinates); -kv keeps them, the same attributes as prep's file.
+            for out, extra in ((theirs, []), (kept, ["-kv"])):
+                r = subprocess.run([str(GLTFPACK), "-i", str(files["float"]), "-o", str(out), "-cc", *extra],
+                                   capture_output=True, text=True, timeout=600)
+                if r.returncode != 0:
+                    print(f"{path.name}: gltfpack failed: {r.stderr.strip()[:200]}", file=sys.stderr)
+                    failed = True
+            if failed:
                 continue
-            tris = report.triangles
-            row = dict(file=path.name, triangles=tris, prep_bytes=ours.stat().st_size,
-                       gltfpack_bytes=theirs.stat().st_size, prep_acmr=worst_acmr(ours),
-                       gltfpack_acmr=worst_acmr_decoded(theirs, tmp),
-                       max_deviation_mm=report.max_deviation_mm, tolerance_mm=args.tolerance,
+            tris = row["triangles"]
+            row["gltfpack_kv_bytes"] = kept.stat().st_size
+            row["gltfpack_kv_bytes_per_triangle"] = row["gltfpack_kv_bytes"] / tris
+            row["ratio_kv"] = row["meshopt_bytes"] / row["gltfpack_kv_bytes"]
+            row.update(gltfpack_bytes=theirs.stat().st_size, prep_acmr=worst_acmr(files["meshopt"]),
+                       gltfpack_acmr=worst_acmr(theirs), gltfpack_moved_mm=moved_mm(files["float"], theirs),
+                       prep_moved_mm=moved_mm(files["float"], files["meshopt"]),
                        seconds=time.perf_counter() - t0)
-            row["prep_bytes_per_triangle"] = row["prep_bytes"] / tris
-            row["gltfpack_bytes_per_triangle"] = row["gltfpack_bytes"] / tris
-            row["ratio"] = row["prep_bytes"] / row["gltfpack_bytes"]
+            for key in ("float", "quantized", "meshopt", "gltfpack"):
+                row[f"{key}_bytes_per_triangle"] = row[f"{key}_bytes"] / tris
+            row["ratio"] = row["meshopt_bytes"] / row["gltfpack_bytes"]
             rows.append(row)
-            print(f"{path.name[:26]:26} {tris:>10,} {row['prep_bytes']:>10,} {row['prep_bytes_per_triangle']:7.2f} "
-                  f"{row['gltfpack_bytes']:>11,} {row['gltfpack_bytes_per_triangle']:7.2f} {row['ratio']:6.2f} "
-                  f"{row['prep_acmr']:6.3f}", flush=True)
-    ratios = [r["ratio"] for r in rows]
-    summary = {"geomean_ratio": float(np.exp(np.mean(np.log(ratios)))) if ratios else None,
-               "worst_prep_acmr": max((r["prep_acmr"] for r in rows), default=None)}
-    print(f"prep / gltfpack bytes, geometric mean: {summary['geomean_ratio']:.2f}; "
-          f"worst prep ACMR: {summary['worst_prep_acmr']:.3f}")
+            print(f"{path.name[:26]:26} {tris:>10,} {row['float_bytes_per_triangle']:9.2f} "
+                  f"{row['quantized_bytes_per_triangle']:9.2f} {row['meshopt_bytes_per_triangle']:11.2f} "
+                  f"{row['gltfpack_bytes_per_triangle']:12.2f} {row['gltfpack_kv_bytes_per_triangle']:8.2f} "
+                  f"{row['ratio']:6.2f} {row['ratio_kv']:6.2f} {row['prep_acmr']:6.3f} "
+                  f"{row['meshopt_max_deviation_mm']:7.4f} {args.tolerance:5.2f} {row['gltfpack_moved_mm']:11.4f}",
+                  flush=True)
+
+    def geomean(key):
+        vals = [r[key] for r in rows]
+        return float(np.exp(np.mean(np.log(vals)))) if vals else None
+
+    summary = {"geomean_ratio_meshopt_to_gltfpack": geomean("ratio"),
+               "geomean_ratio_meshopt_to_gltfpack_kv": geomean("ratio_kv"),
+               "geomean_bytes_per_triangle": {k: geomean(f"{k}_bytes_per_triangle")
+                                              for k in ("float", "quantized", "meshopt", "gltfpack", "gltfpack_kv")},
+               "worst_prep_acmr": max((r["prep_acmr"] for r in rows), default=None),
+               "files_over_tolerance_prep": sum(r["meshopt_max_deviation_mm"] > r["tolerance_mm"] for r in rows),
+               "files_gltfpack_moved_over_budget": sum(
+                   r["gltfpack_moved_mm"] > r["tolerance_mm"] - r["float_max_deviation_mm"] for r in rows)}
+    print(f"prep meshopt / gltfpack -cc bytes, geometric mean: {summary['geomean_ratio_meshopt_to_gltfpack']:.2f} "
+          f"(against -cc -kv: {summary['geomean_ratio_meshopt_to_gltfpack_kv']:.2f}); "
+          f"bytes per triangle (geomean): " + ", ".join(f"{k} {v:.2f}" for k, v in
+                                                        summary["geomean_bytes_per_triangle"].items())
+          + f"; worst prep ACMR {summary['worst_prep_acmr']:.3f}; files where gltfpack moved vertices past "
+          f"the deviation budget: {summary['files_gltfpack_moved_over_budget']} of {len(rows)}")
     result = {"command": "bench/delivery.py " + " ".join(argv or sys.argv[1:]), "machine": platform.node(),
-              "gltfpack": "1.3 (bench/package.json)", "fifo": FIFO, "summary": summary, "rows": rows}
+              "gltfpack": "1.3 (bench/package.json), -cc on prep's float32 file", "fifo": FIFO,
+              "summary": summary, "rows": rows}
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {args.out}")
     return 0
-
-
-def worst_acmr_decoded(path: Path, tmp: str) -> float | None:
-    """gltfpack's worst misses per triangle, its file decoded back to plain buffers by
-    gltf-transform (prep's reader does not decode EXT_meshopt_compression)."""
-    tool = ROOT / "bench" / "node_modules" / ".bin" / "gltf-transform"
-    if not tool.exists():
-        return None
-    plain = Path(tmp) / "gltfpack_plain.glb"
-    r = subprocess.run([str(tool), "copy", str(path), str(plain)], capture_output=True, text=True, timeout=600)
-    if r.returncode != 0:
-        return None
-    try:
-        return worst_acmr(plain)
-    except Exception:  # a file prep's reader refuses (a quantized attribute it does not read)
-        return None
 
 
 if __name__ == "__main__":

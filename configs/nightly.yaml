@@ -18,6 +18,7 @@ profiles:
   final:
     chord_tolerance_mm: 0.02
     angle_deg: 10
+    compress: meshopt
     # A profile's overrides replace the top-level list. Without this, the rim's 0.05 mm
     # below would be looser than final's 0.02 mm: highlights on a rim are the first thing
     # reviewers notice, so rims stay tighter than the rest in every profile.
@@ -117,3 +118,11 @@ jobs: 1
 part_timeout_s: 900
 # Every file written goes through the Khronos glTF-Validator; its counts are in the report.
 validate_gltf: true
+
+delivery:
+  # Integer vertex data (KHR_mesh_quantization) inside each part's tolerance: the report's
+  # deviation is of the file as written. Compression (meshopt) makes the files about a
+  # third of that again, but then only viewers with EXT_meshopt_compression read them
+  # (three.js with its decoder, Babylon.js); final, which leaves the house, turns it on.
+  quantize: true
+  compress: none

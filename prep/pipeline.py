@@ -262,7 +262,8 @@ def merge_scenes(scenes: list, labels: list[str]):
     return Scene("scene", tuple(nodes), tuple(roots), tuple(parts), "mm", extras_doc, materials=tuple(materials),
                  part_extras=tuple(extras), mm_per_repeat=first.mm_per_repeat, up_axis=first.up_axis,
                  part_lods=tuple(lods) if any(lods) else (), double_sided=tuple(sides),
-                 deviation_attribute=first.deviation_attribute)
+                 deviation_attribute=first.deviation_attribute, quantize=first.quantize,
+                 compress=first.compress, compress_fallback=first.compress_fallback)
 
 
 def merge_file(output: str, settings, inputs) -> dict:
@@ -448,7 +449,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
                   # Open surfaces show their back; closed solids never do (culling).
                   double_sided=tuple(r.open_edges > 0 for r in records),
                   deviation_attribute=settings.delivery.deviation_attribute,
-                  gpu_instancing_min=gpu_instancing_min)
+                  gpu_instancing_min=gpu_instancing_min, **delivery_fields(settings))
     stages = StageSeconds(read=read.seconds, sew=sew_seconds, mesh=t_mesh, measure=t_measure, weld=t_weld,
                           uv=t_uv, lod=t_lod, scene=t_scene)
     report = FileReport.of(source=source, material=settings.materials.material, format=model.format,
@@ -460,6 +461,12 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
         report = dataclasses.replace(report, scene=scene_record, triangles=scene_record.triangles_after,
                                      triangles_drawn=scene_record.triangles_drawn_after)
     return scene, report
+
+
+def delivery_fields(settings) -> dict:
+    """The `Scene` fields the delivery settings set (quantize, compress, compress_fallback)."""
+    d = settings.delivery
+    return {"quantize": d.quantize, "compress": d.compress, "compress_fallback": d.compress_fallback}
 
 
 def run_scene_stage(settings) -> bool:
@@ -485,9 +492,9 @@ def write_output(scene, report, output: str, fmt: str, *, report_3d: bool = Fals
     remove_sidecar(output)
     layout: list = []
     sizes = write_scene(scene, output, fmt=fmt, layout=layout)
-    if report_3d:
-        write_sidecar(scene, layout, report, output)
-    return report.written(output, sizes, time.perf_counter() - t_w)
+    if report_3d:  # with the deviations of the file as written (quantization included)
+        write_sidecar(scene, layout, report.written(output, sizes, 0.0, layout), output)
+    return report.written(output, sizes, time.perf_counter() - t_w, layout)
 
 
 def material_index(presets, materials: tuple) -> tuple[np.ndarray, tuple]:

@@ -80,7 +80,15 @@ def test_report_before_and_after_save(rim):
     assert after.seconds == pytest.approx(before.seconds + after.seconds_by_stage.write)
     assert rim["conversion"].report is after
     assert dataclasses.replace(after, output=None, bytes=None, seconds=before.seconds,
-                               seconds_by_stage=before.seconds_by_stage) == before
+                               seconds_by_stage=before.seconds_by_stage, meshes=before.meshes,
+                               max_deviation_mm=before.max_deviation_mm) == before
+    # Writing tells each mesh's position grid; a grid's rounding joins its deviation.
+    for b, a in zip(before.meshes, after.meshes):
+        added = a.position_error_mm if a.position_step_mm is not None else 0.0
+        assert a.max_deviation_mm == pytest.approx(b.max_deviation_mm + added)
+        assert dataclasses.replace(a, position_step_mm=None, position_error_mm=0.0,
+                                   max_deviation_mm=b.max_deviation_mm) == b
+    assert after.max_deviation_mm == max(m.max_deviation_mm for m in after.meshes)
     # The scene is what was written: its parts' triangles are the report's.
     assert sum(p.n_triangles for p in rim["conversion"].scene.parts) == after.triangles
 

@@ -722,12 +722,13 @@ def test_sections_are_the_tables_keys_with_its_defaults():
 
 def test_the_flags_are_the_documented_ones():
     # The names users type today stay; --allow-partial, --no-report-3d,
-    # --deviation-attribute and the scene stage's four are the new flags.
+    # --deviation-attribute, the scene stage's four and delivery's three are the new flags.
     assert {f for s in table.TABLE for f in s.flags} == {
         "--tolerance", "--tolerance-rel", "--angle", "--max-edge", "--max-triangles", "--no-guarantee",
         "--sewing-tolerance", "--no-sew", "--no-weld", "--crease", "--material", "--format", "--jobs", "-j",
         "--scheduler", "--memory-limit", "--part-timeout", "--allow-partial", "--no-report-3d",
-        "--deviation-attribute", "--hidden-removal", "--instance-shapes", "--min-screen-fraction", "--merge"}
+        "--deviation-attribute", "--hidden-removal", "--instance-shapes", "--min-screen-fraction", "--merge",
+        "--no-quantize", "--compress", "--compress-fallback"}
 
 
 @pytest.mark.parametrize("command", [["batch"], ["nightly"]])

@@ -237,6 +237,11 @@ def test_lod_levels_are_instanced_too(validator, tmp_path):
         lod = doc["nodes"][node["extensions"]["MSFT_lod"]["ids"][0]]
         assert lod["extensions"][EXT] == node["extensions"][EXT]  # each level at every instance
         assert {k: lod.get(k) for k in ("translation", "scale")} == {k: node.get(k) for k in ("translation", "scale")}
+    # The scene's roots are the full-resolution instancing nodes, never their levels (the
+    # writer once returned the last node appended, a level, as the root).
+    roots = [doc["nodes"][i] for i in doc["scenes"][0]["nodes"]]
+    assert sum(1 for n in roots if n in carriers) == 2
+    assert not any("LOD" in n.get("name", "") for n in roots)
 
 
 # --------------------------------------------------------------------------- the reader's checks

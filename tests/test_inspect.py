@@ -26,17 +26,22 @@ from scipy.spatial import cKDTree
 from prep.report.inspect import SCHEMA_PATH, read_array, sidecar_path
 
 TOLERANCE = 0.1  # mm
-_COMPONENTS = {5121: "<u1", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
+_COMPONENTS = {5120: "<i1", 5121: "<u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
 def _accessor(doc: dict, binary: bytes, index: int) -> np.ndarray:
+    """The accessor's values as stored (integers for quantized positions: the sidecar's
+    POSITION frame is theirs), through the view's byteStride where it has one."""
     acc = doc["accessors"][index]
     view = doc["bufferViews"][acc["bufferView"]]
     width = _WIDTH[acc["type"]]
+    dtype = np.dtype(_COMPONENTS[acc["componentType"]])
     start = view.get("byteOffset", 0) + acc.get("byteOffset", 0)
-    data = np.frombuffer(binary, dtype=_COMPONENTS[acc["componentType"]], count=acc["count"] * width, offset=start)
-    return data.reshape(acc["count"], width) if width > 1 else data
+    stride = view.get("byteStride", dtype.itemsize * width)
+    rows = np.frombuffer(binary, dtype=np.uint8, count=stride * acc["count"], offset=start).reshape(acc["count"], stride)
+    data = np.ascontiguousarray(rows[:, :dtype.itemsize * width]).view(dtype).reshape(acc["count"], width)
+    return data if width > 1 else data.reshape(-1)
 
 
 def _mesh_triangles(doc: dict, binary: bytes, mesh: int) -> list[tuple[np.ndarray, np.ndarray, dict]]:
@@ -265,7 +270,17 @@ def test_wheel_batch_sidecar_per_mesh(batch_wheels):
         assert float(np.nanmax(values)) == pytest.approx(rec["max_deviation_mm"], rel=1e-6)
         centroids = _corners_m(prims).mean(axis=1)
         worst = np.flatnonzero(values == np.nanmax(values))
-        assert np.min(np.linalg.norm(centroids[worst] - entry["worst_m"], axis=1)) < 1e-7
+        # worst_m is the exact centroid; the file's corners are off by the grid's rounding,
+        # in POSITION units as stored (grid steps for integers, metres for float32).
+        near = 1e-7
+        if rec["position_step_mm"] is not None:
+            integer = doc["accessors"][prims[0][2]["attributes"]["POSITION"]]["componentType"] != 5126
+            near += rec["position_error_mm"] / (rec["position_step_mm"] if integer else 1000.0)
+            if integer:  # the sidecar's frame is the normalized one, q / 32767 (127 for BYTE)
+                top = 32767 if doc["accessors"][prims[0][2]["attributes"]["POSITION"]]["componentType"] == 5122 else 127
+                centroids = centroids / top
+                near /= top
+        assert np.min(np.linalg.norm(centroids[worst] - entry["worst_m"], axis=1)) < near
         assert len(rec["worst_deviation_at_mm"]) == 3
         assert "_DEVIATION" not in json.dumps(doc["meshes"])  # off by default
 

@@ -193,7 +193,9 @@ def test_wheel_assembly_acceptance(wheels, validator):
     assert body_mat["extensions"]["KHR_materials_clearcoat"]["clearcoatFactor"] == 1.0
     assert body_mat["extensions"]["PREP_materials_shading"]["model"] == "paint"
     assert "PREP_materials_shading" in doc["extensionsUsed"]
-    assert "extensionsRequired" not in doc  # other viewers fall back to the core material
+    # Other viewers fall back to the core material: no material extension is required
+    # (quantized vertex data is, which every viewer that reads the file must decode).
+    assert set(doc.get("extensionsRequired", ())) <= {"KHR_mesh_quantization"}
     for m in doc["materials"]:
         pbr = m["pbrMetallicRoughness"]
         assert len(pbr["baseColorFactor"]) == 4 and 0 <= pbr["roughnessFactor"] <= 1
@@ -282,9 +284,13 @@ def test_paint_textures_decode_as_documented(wheels):
     assert linear[-1, -1, 0] > 10 * linear[-1, -1, 1]
     coat = _material(doc, "body")["extensions"]["KHR_materials_clearcoat"]
     assert coat["clearcoatNormalTexture"]["index"] == paint["orangePeelTexture"]["index"]
-    # Tiling: one orange-peel tile per orange_peel_mm of surface (TEXCOORD_0 unit = 100 mm).
+    # Tiling: one orange-peel tile per orange_peel_mm of surface. A TEXCOORD_0 unit is 100 mm
+    # times the power of two R the quantized coordinates were divided by (1 unquantized).
     scale = coat["clearcoatNormalTexture"]["extensions"]["KHR_texture_transform"]["scale"]
-    assert scale == [pytest.approx(100 / PRESETS["metallic_paint"].orange_peel_mm)] * 2
+    r = scale[0] / (100 / PRESETS["metallic_paint"].orange_peel_mm)
+    assert r >= 1 and math.log2(r) == pytest.approx(round(math.log2(r)), abs=1e-9)
+    assert scale == [pytest.approx(100 * r / PRESETS["metallic_paint"].orange_peel_mm)] * 2
+    assert paint["orangePeelTiling"] == pytest.approx(scale[0])
     assert paint["clearcoatF0"] == pytest.approx(0.04)
 
 

@@ -120,7 +120,9 @@ def files(tmp_path_factory):
         part_lods=wheels.part_lods[:k] + (levels,) + wheels.part_lods[k + 1:])
     res = {}
     for name, scene in scenes.items():
-        scene = dataclasses.replace(scene, deviation_attribute=True)
+        # Float attributes: this file compares the written order with the part's own values
+        # (tests/test_delivery.py checks the quantized and compressed files).
+        scene = dataclasses.replace(scene, deviation_attribute=True, quantize=False)
         layout: list = []
         path = out / f"{name}.glb"
         counts = write_glb(scene, path, layout=layout)

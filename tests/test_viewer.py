@@ -4,13 +4,22 @@ In:  (1) a tiny hand-made GLB written here (a box with a KHR_materials_clearcoat
      KHR_materials_ior material, and one box mesh with KHR_materials_anisotropy and
      TANGENT placed by four nodes), which checks the harness itself;
      (2) sample_cad/wheel_assembly.step converted by prep's real CLI
-     (`prep batch ... --tolerance 0.5`: conftest.batch_wheels, shared with test_batch).
+     (`prep batch ... --tolerance 0.5`: conftest.batch_wheels, shared with test_batch);
+     (3) sample_cad/rim.step converted three ways at the same tolerance:
+     `--no-quantize` (float32), the default (KHR_mesh_quantization: SHORT positions under a
+     node scale, BYTE normals / tangents) and `--compress meshopt` (EXT_meshopt_compression,
+     required; decoded by three's MeshoptDecoder, which page.mjs gives GLTFLoader).
      Each GLB is rendered once by tests/viewer/three_render.mjs (Node + playwright-core +
      Debian's /usr/bin/chromium, three.js from .tools/node_modules).
 Out: assertions on the viewer's JSON report: the 256x256 frame is not blank (share of
      non-background pixels, shading spread inside the parts), the materials three.js built
      carry clearcoat / anisotropy, the instanced mesh is one geometry drawn by four nodes,
-     and the page logged no errors. Pixel values 0..255.
+     and the page logged no errors; for (3), on 128x128 frames, that the quantized and the
+     compressed file load cleanly and match the float32 one: the same triangle count, the
+     world-space box of the decoded vertices within the file's position-grid error
+     (extras.prep.position_quantization_mm), and the same picture within a few levels
+     (thresholds and measured values at DELIVERY below). Pixel values 0..255, lengths m
+     unless named _mm.
 
 Skips when node or chromium ($PREP_CHROMIUM, default /usr/bin/chromium) is missing
 (`make test` installs both); a missing three / playwright-core is installed into .tools
@@ -28,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import BATCH_TOLERANCE, REPO, RIM, read_glb
 
 from prep.gltf import validate
 from prep.errors import PrepError
@@ -49,7 +58,7 @@ MIN_FG_LUMA_STD = 3.0
 
 @pytest.fixture(scope="module")
 def viewer():
-    """run(glb, png) -> the script's JSON report; skips without node or chromium."""
+    """run(glb, png, size=SIZE) -> the script's JSON report; skips without node or chromium."""
     node = shutil.which("node")
     if node is None:
         pytest.skip("node is not on PATH; the viewer test drives Chromium from Node.js "
@@ -68,8 +77,8 @@ def viewer():
         if missing:
             pytest.fail(f"still missing after install: {missing}")
 
-    def run(glb: Path, png: Path) -> dict:
-        cmd = [node, str(SCRIPT), str(glb), "--size", str(SIZE), "--png", str(png),
+    def run(glb: Path, png: Path, size: int = SIZE) -> dict:
+        cmd = [node, str(SCRIPT), str(glb), "--size", str(size), "--png", str(png),
                "--timeout", "60", "--tools", str(TOOLS), "--chromium", str(CHROMIUM)]
         # The script enforces its own 60 s; this outer limit only catches a hung node.
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=90)
@@ -299,3 +308,184 @@ def test_wheels_rim_has_anisotropy(wheels):
 
 def test_wheels_rim_one_geometry_four_nodes(wheels):
     assert_instanced(wheels["report"], "rim", 4)
+
+
+# --------------------------------------------------------------------------- (3) delivery options
+
+# sample_cad/rim.step at the batch tests' coarse tolerance (0.5 mm): enough deviation budget
+# is left that prep writes integer (SHORT) positions with a node scale, besides BYTE normals
+# and tangents, so three.js has to dequantize all of them; its brushed-aluminium anisotropy
+# follows the tangents, which makes the picture sensitive to how they were decoded.
+# (body_panel.step was tried first: smooth and gently lit, it rendered nearly the same with
+# its normals and tangents deleted, 1.7 levels mean difference, so it could not tell.)
+DELIVERY = {"plain": ["--no-quantize"], "quantized": [], "meshopt": ["--compress", "meshopt"]}
+# The pictures are compared on a smaller canvas than the other tests': they need no detail,
+# only the same pixels from each file.
+DELIVERY_SIZE = 128
+# A "level" is one step of 0..255 in a channel; two pictures agree at a pixel when no channel
+# differs by more than LEVELS. Measured on rim.step, SwiftShader, three r187, 128 px (the
+# part covers 28 % of the frame), against the plain file's picture (a second render of which
+# is identical, 0 levels everywhere):
+#                         quantized  meshopt   quantized file with TANGENT deleted
+#   frame within 8        99.62 %    99.46 %   86.1 %
+#   part within 8         98.6 %     98.1 %    50.1 %
+#   part mean             1.01       1.24      16.7 levels
+#   silhouette changed    0          1 pixel   0
+# The residue is the 8-bit normals and tangents (a direction step of up to ~0.5 degrees)
+# under the sharp anisotropic highlight, and with meshopt a coarser position grid (prep picks
+# 0.125 mm steps there, 7.8 um without compression): a few pixels where a spoke's edge moves
+# change a lot (largest 124 and 244 levels), so the checks are shares and a mean, not a
+# maximum. Each threshold sits between the good files and the broken one with room on both
+# sides.
+LEVELS = 8
+MIN_SHARE_WITHIN = 0.99        # of all pixels, within LEVELS
+MIN_PART_SHARE_WITHIN = 0.95   # of the part's pixels (part in either picture), within LEVELS
+MAX_PART_MEAN_LEVELS = 3.0     # mean of the largest channel difference over the part's pixels
+MAX_SILHOUETTE_CHANGE = 0.005  # pixels part in one picture, background in the other, / part pixels
+# Float32 metres of the plain file and three's float arithmetic, on top of the grid's error.
+FLOAT_SLACK_M = 1e-6
+# Where a file does not say its grid's error: the issue's 0.1 mm.
+DEFAULT_QUANTIZATION_MM = 0.1
+
+
+def file_triangles(doc: dict) -> int:
+    """Triangles the default scene of a glTF document draws: its nodes' meshes' triangle
+    primitives (index counts / 3; MSFT_lod's coarser levels are not in the scene)."""
+    count = 0
+    stack = list(doc["scenes"][doc.get("scene", 0)]["nodes"])
+    while stack:
+        node = doc["nodes"][stack.pop()]
+        stack.extend(node.get("children", []))
+        if "mesh" not in node:
+            continue
+        for prim in doc["meshes"][node["mesh"]]["primitives"]:
+            assert prim.get("mode", 4) == 4, prim
+            n = doc["accessors"][prim["indices"]]["count"] if "indices" in prim else \
+                doc["accessors"][prim["attributes"]["POSITION"]]["count"]
+            count += n // 3
+    return count
+
+
+def quantization_mm(doc: dict) -> float:
+    """The largest position-grid error the file's meshes state (extras.prep), mm; 0 where
+    every mesh says none (float32 positions), DEFAULT_QUANTIZATION_MM where one says nothing."""
+    worst = 0.0
+    for mesh in doc["meshes"]:
+        prep_extras = (mesh.get("extras") or {}).get("prep")
+        if not isinstance(prep_extras, dict):
+            return DEFAULT_QUANTIZATION_MM
+        worst = max(worst, float(prep_extras.get("position_quantization_mm", 0.0)))
+    return worst
+
+
+@pytest.fixture(scope="module")
+def delivered(tmp_path_factory, viewer):
+    """rim.step converted three ways and rendered: {way: {"doc", "report", "pixels", "png"}}."""
+    from prep.cli import main
+    from prep.materials.textures import decode_png
+
+    root = tmp_path_factory.mktemp("viewer_delivery")
+    out = {}
+    for way, flags in DELIVERY.items():
+        folder = root / way
+        code = main(["batch", str(RIM), "-o", str(folder), "--tolerance", BATCH_TOLERANCE, "-q", *flags])
+        glb = folder / "rim.glb"
+        assert code == 0 and glb.is_file(), (way, code)
+        png = root / f"{way}.png"
+        report = viewer(glb, png, DELIVERY_SIZE)
+        pixels = np.rint(decode_png(png.read_bytes())[..., :3] * 255).astype(np.int32)
+        out[way] = {"doc": read_glb(glb)[0], "report": report, "pixels": pixels, "png": png}
+    return out
+
+
+
+def _attribute_types(doc: dict) -> dict[str, set[int]]:
+    types: dict[str, set[int]] = {}
+    for mesh in doc["meshes"]:
+        for prim in mesh["primitives"]:
+            for name, acc in prim["attributes"].items():
+                types.setdefault(name, set()).add(doc["accessors"][acc]["componentType"])
+    return types
+
+
+def test_delivery_files_are_what_they_claim(delivered):
+    """The three files differ the way their options say, so the checks below compare a
+    quantized and a meshopt-compressed file against a float32 one (5126: FLOAT)."""
+    plain, quant, packed = (delivered[w]["doc"] for w in DELIVERY)
+    assert set(plain.get("extensionsUsed", [])).isdisjoint({"KHR_mesh_quantization", "EXT_meshopt_compression"})
+    assert all(t == {5126} for t in _attribute_types(plain).values()), _attribute_types(plain)
+    for doc in (quant, packed):
+        types = _attribute_types(doc)
+        assert "KHR_mesh_quantization" in doc.get("extensionsRequired", []), doc.get("extensionsRequired")
+        # Integer positions (dequantized by the node's scale) are what makes this worth
+        # testing; a sample that gets float32 positions needs a coarser tolerance.
+        assert 5126 not in types["POSITION"] and 5126 not in types["NORMAL"], types
+        assert 0 < quantization_mm(doc) < float(BATCH_TOLERANCE), quantization_mm(doc)
+    assert "EXT_meshopt_compression" in packed.get("extensionsRequired", []), packed.get("extensionsRequired")
+    assert "EXT_meshopt_compression" not in quant.get("extensionsUsed", [])
+
+
+@pytest.mark.parametrize("way", list(DELIVERY))
+def test_delivery_loads_without_errors(delivered, way):
+    rep = delivered[way]["report"]
+    assert_no_page_errors(rep)
+    # GLTFLoader warns (not fails) on some extension trouble; none here.
+    warnings = [c["text"] for c in rep["console"] if c["type"] == "warning"
+                and any(w in c["text"].lower() for w in ("extension", "meshopt", "quantiz", "gltf"))]
+    assert not warnings, warnings
+    assert_not_blank(rep)
+
+
+@pytest.mark.parametrize("way", ["quantized", "meshopt"])
+def test_delivery_same_triangles(delivered, way):
+    """three.js draws the triangles the plain file has: counted in the decoded index
+    buffers, in what the renderer drew, and in the file's accessors."""
+    plain, rep = delivered["plain"], delivered[way]["report"]
+    expected = file_triangles(plain["doc"])
+    assert plain["report"]["drawn"]["triangles"] == expected
+    assert file_triangles(delivered[way]["doc"]) == expected
+    assert rep["drawn"]["triangles"] == expected, rep["drawn"]
+    assert rep["render_info"]["triangles"] == plain["report"]["render_info"]["triangles"] == expected
+
+
+@pytest.mark.parametrize("way", ["quantized", "meshopt"])
+def test_delivery_same_world_box(delivered, way):
+    """The world-space box of the decoded, dequantized vertices (node scale applied) is the
+    plain file's within the grid error the file states (extras.prep.position_quantization_mm):
+    no vertex moved further than that, so no face of the box did either."""
+    plain, got = delivered["plain"]["report"]["drawn"], delivered[way]["report"]["drawn"]
+    tol_m = quantization_mm(delivered[way]["doc"]) / 1000.0 + FLOAT_SLACK_M
+    lo_err = np.abs(np.subtract(got["min"], plain["min"]))
+    hi_err = np.abs(np.subtract(got["max"], plain["max"]))
+    assert max(lo_err.max(), hi_err.max()) <= tol_m, \
+        f"box moved by {lo_err * 1e3} / {hi_err * 1e3} mm, allowed {tol_m * 1e3:.4f} mm: {got} vs {plain}"
+    # The accessors' min/max (what three's own Box3 reads) agree as well.
+    for key in ("min", "max"):
+        np.testing.assert_allclose(delivered[way]["report"]["bounds"][key],
+                                   delivered["plain"]["report"]["bounds"][key], rtol=0, atol=tol_m)
+
+
+def picture_difference(a: np.ndarray, b: np.ndarray, background) -> dict:
+    """How two (h, w, 3) 0..255 frames differ: the largest channel difference per pixel,
+    summarised over the frame and over the part (pixels off the background in either)."""
+    diff = np.abs(a - b).max(axis=2)
+    bg = np.asarray(background[:3])
+    fg_a = np.abs(a - bg).max(axis=2) > 2
+    fg_b = np.abs(b - bg).max(axis=2) > 2
+    part = fg_a | fg_b
+    return {"share_within": float((diff <= LEVELS).mean()),
+            "part_share_within": float((diff[part] <= LEVELS).mean()),
+            "part_mean": float(diff[part].mean()),
+            "max": int(diff.max()),
+            "silhouette_change": float((fg_a != fg_b).sum() / max(1, part.sum()))}
+
+
+@pytest.mark.parametrize("way", ["quantized", "meshopt"])
+def test_delivery_same_picture(delivered, way):
+    plain, got = delivered["plain"], delivered[way]
+    d = picture_difference(got["pixels"], plain["pixels"], plain["report"]["image"]["background"])
+    where = f"{d} ({got['png']} vs {plain['png']})"
+    assert d["silhouette_change"] <= MAX_SILHOUETTE_CHANGE, where
+    assert d["share_within"] >= MIN_SHARE_WITHIN, where
+    assert d["part_share_within"] >= MIN_PART_SHARE_WITHIN, where
+    assert d["part_mean"] <= MAX_PART_MEAN_LEVELS, where

@@ -32,6 +32,7 @@ HIDDEN_REMOVAL = ("off", "parts", "faces", "triangles")
 MESH_ALGOS = ("delabella", "watson")  # the keys of prep.kernel.tessellate._ALGOS (a test checks)
 UV_MODES = ("atlas", "surface")
 GLTF_FORMATS = ("glb", "gltf")
+COMPRESSIONS = ("none", "meshopt")
 TOLERANCES = ("chord_tolerance_mm", "chord_tolerance_rel")  # exactly one is set; either clears the other
 
 
@@ -199,6 +200,20 @@ TABLE: tuple[Setting, ...] = (
                  "per vertex the largest measured deviation of its triangles, mm (-1: not "
                  "measured)",
             flags=("--deviation-attribute",)),
+    Setting("quantize", "delivery", "bool", True,
+            help="integer vertex attributes (KHR_mesh_quantization): positions on the grid "
+                 "each part's deviation budget (tolerance minus measured deviation) allows, "
+                 "float32 where none is left; 8-bit normals and tangents; 16-bit texture "
+                 "coordinates. The report's deviation is of the file as written",
+            flags=("--no-quantize",)),
+    Setting("compress", "delivery", "str", "none", choices=COMPRESSIONS, noun="compression",
+            help="code vertex and index data with meshoptimizer (EXT_meshopt_compression, "
+                 "then required by the file unless compress_fallback)",
+            flags=("--compress",), metavar="CODEC"),
+    Setting("compress_fallback", "delivery", "bool", False,
+            help="with compress, also write the plain data, for viewers without "
+                 "EXT_meshopt_compression (the file grows by it)",
+            flags=("--compress-fallback",)),
     # --------------------------------------------------------------- scene
     Setting("hidden_removal", "scene", "str", "off", choices=HIDDEN_REMOVAL, noun="hidden-removal mode",
             help="remove what no view sees (prep.scene): whole placed parts, B-rep faces or "

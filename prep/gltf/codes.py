@@ -49,7 +49,8 @@ GLB_MAGIC, GLB_VERSION = 0x46546C67, 2  # b"glTF"
 CHUNK_JSON, CHUNK_BIN = 0x4E4F534A, 0x004E4942
 GLB_MAX_BYTES = 2**32 - 1  # the header stores the length as uint32
 
-# Extensions prep writes (all in extensionsUsed, none in extensionsRequired).
+# Extensions prep writes (all in extensionsUsed; in extensionsRequired only
+# EXT_mesh_gpu_instancing, KHR_mesh_quantization, and EXT_meshopt_compression without fallback).
 KHR_MATERIALS_ANISOTROPY = "KHR_materials_anisotropy"
 KHR_MATERIALS_CLEARCOAT = "KHR_materials_clearcoat"
 KHR_MATERIALS_IOR = "KHR_materials_ior"
@@ -57,6 +58,11 @@ KHR_MATERIALS_TRANSMISSION = "KHR_materials_transmission"
 KHR_TEXTURE_TRANSFORM = "KHR_texture_transform"
 MSFT_LOD = "MSFT_lod"
 EXT_MESH_GPU_INSTANCING = "EXT_mesh_gpu_instancing"
+KHR_MESH_QUANTIZATION = "KHR_mesh_quantization"  # integer vertex attributes (prep.gltf.quantize)
+EXT_MESHOPT_COMPRESSION = "EXT_meshopt_compression"  # meshoptimizer's codecs per buffer view
+# EXT_meshopt_compression's bufferView modes and filters (its spec's enums).
+MESHOPT_MODES = ("ATTRIBUTES", "TRIANGLES", "INDICES")
+MESHOPT_FILTERS = ("NONE", "OCTAHEDRAL", "QUATERNION", "EXPONENTIAL")
 PREP_MATERIALS_SHADING = "PREP_materials_shading"
 
 IOR_DEFAULT = 1.5  # KHR_materials_ior's value when the extension is absent

@@ -3,10 +3,15 @@
 In:  a path: .glb, or .gltf whose buffers and images are base64 `data:` URIs or files beside
      it. Relative URIs are percent-decoded (prep's writer percent-encodes the .bin name, so
      `wheel rim.gltf` refers to `wheel%20rim.bin`).
-Out: `Gltf`: the JSON document as parsed, the buffers (bytes), and the accessor arrays that
-     mesh primitives use, decoded: (count, components), float32 for FLOAT and for normalized
-     integer accessors (value / type max, at least -1), else the stored integer type;
-     read-only; likewise the EXT_mesh_gpu_instancing attributes of nodes. `image_bytes`
+Out: `Gltf`: the JSON document as parsed, the buffers (bytes; b"" for an
+     EXT_meshopt_compression fallback buffer, which is not read), and the accessor arrays
+     that mesh primitives use, decoded, read-only, (count, components): every vertex
+     attribute float32 (normalized integers as glTF's value / type max, at least -1; other
+     integers, from KHR_mesh_quantization, as their plain value), indices in their stored
+     integer type; likewise the EXT_mesh_gpu_instancing attributes of nodes. Buffer views
+     with EXT_meshopt_compression are decoded (almeshopt: ATTRIBUTES with the filters NONE,
+     OCTAHEDRAL, QUATERNION and EXPONENTIAL, TRIANGLES), each once, where an accessor read
+     uses them; the decoded bytes stand in for the view's data. `image_bytes`
      gives an image's encoded bytes, `node_matrix` a node's local transform and
      `mesh_instances` the default scene's meshes with their world matrices, one per
      instance of an EXT_mesh_gpu_instancing node.
@@ -19,18 +24,27 @@ Checked, each failure a one-line `PrepError` "FILE: JSON.path: problem" (for exa
   * the fields prep's renderer reads have glTF's JSON types (integers, finite numbers,
     arrays of the stated length), required fields are present, and every index names an
     object that exists;
-  * buffers hold their byteLength, buffer views lie inside their buffers, accessors inside
-    their views;
-  * mesh attributes and indices have a component type and type glTF allows for them, all
-    attributes of a primitive one count, POSITION only finite values, indices below the
-    vertex count;
+  * extensionsUsed / extensionsRequired are arrays of strings;
+  * buffers hold their byteLength (fallback buffers need not), buffer views lie inside
+    their buffers, accessors inside their views;
+  * EXT_meshopt_compression (the extension in extensionsUsed): the view extension's fields,
+    its compressed bytes inside a buffer that holds data, byteLength = count x byteStride,
+    the spec's byteStride / count / filter rules per mode, only compressed views on a
+    fallback buffer; where decoded, the stream's header byte (0xa0 ATTRIBUTES, 0xe1
+    TRIANGLES) and that it decodes. Mode INDICES is refused where a decoded accessor uses it;
+  * mesh attributes (POSITION, NORMAL, TANGENT, every TEXCOORD_n, COLOR_0) and indices have
+    a component type and type glTF allows for them, the integer types of
+    KHR_mesh_quantization only where extensionsUsed lists it; all attributes of a primitive
+    one count, POSITION only finite values, indices below the vertex count;
   * materials: core factors, the clearcoat and anisotropy numbers, and the keys of
     `PREP_materials_shading` by the types `prep.gltf.codes` gives them;
   * the node tree has no cycles;
   * EXT_mesh_gpu_instancing: TRANSLATION and SCALE are VEC3 FLOAT, ROTATION VEC4 FLOAT (or
     normalized BYTE / SHORT), all of one count and finite; other attributes are counted.
-Not read, so not checked: animations, skins, cameras, morph targets; sparse accessors are
-refused where a mesh uses one.
+Not read, so not checked: animations, skins, cameras, morph targets, accessor min / max
+(a quantized POSITION's dequantization is its node's scale and translation, in
+`node_matrix`); sparse accessors are refused where a mesh uses one, images in compressed
+buffer views where `image_bytes` is asked for one.
 """
 
 from __future__ import annotations
@@ -38,6 +52,7 @@ from __future__ import annotations
 import base64
 import json
 import math
+import re
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,34 +63,54 @@ import numpy as np
 from prep.errors import PrepError
 from prep.gltf import codes
 
-# What each attribute may hold (glTF 2.0, 3.7.2.1): component types, normalized integers
-# allowed, accessor types. Attributes prep's renderer does not read are only counted.
+# What each attribute may hold (glTF 2.0, 3.7.2.1): component types as floats, as normalized
+# integers and as plain (not normalized) integers, and accessor types. TEXCOORD stands for
+# every TEXCOORD_n (a texture may name any set). Attributes prep's renderer does not read are
+# only counted.
 _FLOATS = frozenset({codes.FLOAT})
 _UNORMS = frozenset({codes.UNSIGNED_BYTE, codes.UNSIGNED_SHORT})
+_SNORMS = frozenset({codes.BYTE, codes.SHORT})
+_SMALL_INTS = _UNORMS | _SNORMS
+_NONE = frozenset()
 _ATTRIBUTES = {
-    "POSITION": (_FLOATS, frozenset(), ("VEC3",)),
-    "NORMAL": (_FLOATS, frozenset(), ("VEC3",)),
-    "TANGENT": (_FLOATS, frozenset(), ("VEC4",)),
-    "TEXCOORD_0": (_FLOATS, _UNORMS, ("VEC2",)),
-    "COLOR_0": (_FLOATS, _UNORMS, ("VEC3", "VEC4")),
+    "POSITION": (_FLOATS, _NONE, _NONE, ("VEC3",)),
+    "NORMAL": (_FLOATS, _NONE, _NONE, ("VEC3",)),
+    "TANGENT": (_FLOATS, _NONE, _NONE, ("VEC4",)),
+    "TEXCOORD": (_FLOATS, _UNORMS, _NONE, ("VEC2",)),
+    "COLOR_0": (_FLOATS, _UNORMS, _NONE, ("VEC3", "VEC4")),
 }
+# KHR_mesh_quantization's table: what the same attributes may hold where extensionsUsed
+# lists it.
+_QUANTIZED = {
+    **_ATTRIBUTES,
+    "POSITION": (_FLOATS, _SMALL_INTS, _SMALL_INTS, ("VEC3",)),
+    "NORMAL": (_FLOATS, _SNORMS, _NONE, ("VEC3",)),
+    "TANGENT": (_FLOATS, _SNORMS, _NONE, ("VEC4",)),
+    "TEXCOORD": (_FLOATS, _SMALL_INTS, _SMALL_INTS, ("VEC2",)),
+}
+_TEXCOORD = re.compile(r"TEXCOORD_[0-9]+")
 _INDEX_TYPES = frozenset({codes.UNSIGNED_BYTE, codes.UNSIGNED_SHORT, codes.UNSIGNED_INT})
 EXT_MESH_GPU_INSTANCING = codes.EXT_MESH_GPU_INSTANCING
+MESHOPT = codes.EXT_MESHOPT_COMPRESSION
 # The extension's attributes as _ATTRIBUTES (its spec: TRANSLATION and SCALE float only).
 _INSTANCE_ATTRIBUTES = {
-    "TRANSLATION": (_FLOATS, frozenset(), ("VEC3",)),
-    "ROTATION": (_FLOATS, frozenset({codes.BYTE, codes.SHORT}), ("VEC4",)),
-    "SCALE": (_FLOATS, frozenset(), ("VEC3",)),
+    "TRANSLATION": (_FLOATS, _NONE, _NONE, ("VEC3",)),
+    "ROTATION": (_FLOATS, _SNORMS, _NONE, ("VEC4",)),
+    "SCALE": (_FLOATS, _NONE, _NONE, ("VEC3",)),
 }
+# The first byte of each EXT_meshopt_compression stream (its spec, Appendix A): the vertex
+# codec's version 0 and the index codec's version 1. meshoptimizer also decodes other
+# versions (0xa1), which the extension does not allow and other loaders may not read.
+_MESHOPT_HEADERS = {"ATTRIBUTES": 0xA0, "TRIANGLES": 0xE1}
 
 
 @dataclass(frozen=True, eq=False)
 class Gltf:
     """One file, read and checked.
 
-    path: the file; document: its JSON; buffers: one bytes per `buffers` entry; accessors:
-    accessor index -> decoded array, for every accessor a mesh primitive or an
-    EXT_mesh_gpu_instancing attribute uses."""
+    path: the file; document: its JSON; buffers: one bytes per `buffers` entry (b"" for an
+    EXT_meshopt_compression fallback); accessors: accessor index -> decoded array, for every
+    accessor a mesh primitive or an EXT_mesh_gpu_instancing attribute uses."""
 
     path: Path
     document: dict
@@ -91,6 +126,9 @@ class Gltf:
         where = f"images[{image}]"
         if "bufferView" in img:
             view = self.document["bufferViews"][img["bufferView"]]
+            if MESHOPT in view.get("extensions", {}):
+                # The codecs are for geometry and animation; prep's writer never compresses images.
+                self.fail(f"{where}.bufferView", f"images in {MESHOPT} buffer views are not supported")
             off = view.get("byteOffset", 0)
             return self.buffers[view["buffer"]][off: off + view["byteLength"]]
         return _uri_bytes(self.path, img["uri"], f"{where}.uri")
@@ -117,8 +155,8 @@ def read_gltf(path) -> Gltf:
     if not isinstance(asset, dict) or not str(asset.get("version", "")).startswith("2"):
         raise PrepError("not a glTF 2.0 file (asset.version is not 2.x)", path=str(path))
     c = _Checker(path, document)
+    c.extension_lists()
     buffers = tuple(c.buffer(i, b, bin_chunk) for i, b in enumerate(c.array("buffers")))
-    c.buffer_lengths = [len(b) for b in buffers]
     for i, view in enumerate(c.array("bufferViews")):
         c.buffer_view(i, view)
     for i, acc in enumerate(c.array("accessors")):
@@ -249,6 +287,87 @@ def _uri_bytes(path: Path, uri: str, where: str) -> bytes:
         raise PrepError(f"{where}: cannot read {str(target)!r} ({e.strerror or e})", path=str(path)) from None
 
 
+# --------------------------------------------------------------------------- EXT_meshopt_compression
+
+
+def _meshopt_layout_problem(mode: str, filt: str, count: int, stride: int) -> str | None:
+    """What breaks the extension's rules for this mode / filter / layout, or None. Checked
+    before decoding as well: meshoptimizer asserts on some (a stride of 0 aborts the process)."""
+    if count < 1:
+        return f"count {count}: a compressed view holds at least one element"
+    if mode == "ATTRIBUTES":
+        if stride < 4 or stride > 256 or stride % 4:
+            return f"byteStride {stride}: ATTRIBUTES needs a multiple of 4 in 4..256"
+        if filt == "OCTAHEDRAL" and stride not in (4, 8):
+            return f"byteStride {stride}: the OCTAHEDRAL filter needs 4 or 8"
+        if filt == "QUATERNION" and stride != 8:
+            return f"byteStride {stride}: the QUATERNION filter needs 8"
+        return None
+    if stride not in (2, 4):
+        return f"byteStride {stride}: {mode} needs 2 or 4"
+    if filt != "NONE":
+        return f"filter {filt} applies to ATTRIBUTES only, the mode is {mode}"
+    if mode == "TRIANGLES" and count % 3:
+        return f"count {count} is not a multiple of 3 (TRIANGLES)"
+    return None
+
+
+def _round_half_away(v: np.ndarray) -> np.ndarray:
+    """C's round(): halves away from zero (numpy's rint rounds them to even)."""
+    return np.trunc(v + np.copysign(np.float32(0.5), v))
+
+
+def _filter_octahedral(raw: np.ndarray) -> np.ndarray:
+    """The OCTAHEDRAL filter (the spec's Appendix B) on (count, 4 or 8) decoded bytes: four
+    signed 8- or 16-bit components x, y (octahedral), 1.0 in K bits, w (kept) become the
+    unit vector's x, y, z as normalized integers of the same width, and w."""
+    itype = np.dtype("<i1") if raw.shape[1] == 4 else np.dtype("<i2")
+    q = raw.view(itype)
+    c = q.astype(np.float32)
+    with np.errstate(divide="ignore", invalid="ignore"):  # one = 0: undefined by the spec
+        x, y = c[:, 0] / c[:, 2], c[:, 1] / c[:, 2]
+        z = 1 - np.abs(x) - np.abs(y)
+        t = np.minimum(z, 0)  # the negative hemisphere folded back
+        x, y = x - np.copysign(t, x), y - np.copysign(t, y)
+        v = np.stack([x, y, z], axis=1) / np.sqrt(x * x + y * y + z * z)[:, None]
+    top = np.float32(np.iinfo(itype).max)
+    out = q.copy()
+    out[:, :3] = np.clip(_round_half_away(np.nan_to_num(v) * top), -top, top).astype(itype)
+    return out.view(np.uint8)
+
+
+def _filter_quaternion(raw: np.ndarray) -> np.ndarray:
+    """The QUATERNION filter on (count, 8) decoded bytes: three int16 components (the
+    largest left out, scaled by sqrt 2) and 1.0 in K bits whose low 2 bits name the left-out
+    component become four normalized int16 quaternion components."""
+    q = raw.view("<i2")
+    one = (q[:, 3] | 3).astype(np.float32)
+    scale = np.float32(1 / math.sqrt(2))
+    x, y, z = (q[:, k].astype(np.float32) / one * scale for k in range(3))
+    w = np.sqrt(np.maximum(0, 1 - x * x - y * y - z * z))  # the largest, positive
+    left_out = (q[:, 3] & 3).astype(np.intp)
+    out = np.empty_like(q)
+    rows = np.arange(len(q))
+    for k, value in enumerate((w, x, y, z)):  # a cyclic rotation starting at the left-out one
+        out[rows, (left_out + k) % 4] = np.clip(_round_half_away(value * np.float32(32767)), -32767, 32767)
+    return out.view(np.uint8)
+
+
+def _filter_exponential(raw: np.ndarray) -> np.ndarray:
+    """The EXPONENTIAL filter on (count, 4k) decoded bytes: each little-endian int32, an
+    8-bit signed exponent e over a 24-bit signed mantissa m, becomes the float32 m * 2^e."""
+    v = raw.view("<i4")
+    e = v >> 24  # arithmetic shift: the sign comes along
+    m = ((v & 0xFFFFFF) ^ 0x800000) - 0x800000  # sign-extend the low 24 bits
+    with np.errstate(over="ignore"):  # e outside the spec's -100..100: undefined; inf then
+        f = np.ldexp(m.astype(np.float32), e)
+    return np.ascontiguousarray(f, dtype="<f4").view(np.uint8)
+
+
+_MESHOPT_FILTERS = {"NONE": lambda raw: raw, "OCTAHEDRAL": _filter_octahedral,
+                    "QUATERNION": _filter_quaternion, "EXPONENTIAL": _filter_exponential}
+
+
 # --------------------------------------------------------------------------- checks
 
 
@@ -274,13 +393,39 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
+def _allows(spec: tuple, ctype: int, normalized: bool) -> bool:
+    """Whether an attribute `spec` (_ATTRIBUTES) allows this component type."""
+    floats, norms, ints, _ = spec
+    return ctype in floats or ctype in (norms if normalized else ints)
+
+
+def _allowed(spec: tuple) -> str:
+    """An attribute `spec`'s component types, for a message: "FLOAT, or normalized BYTE / SHORT"."""
+    floats, norms, ints, _ = spec
+
+    def names(types):
+        return " / ".join(codes.COMPONENT_NAMES[c] for c in sorted(types))
+
+    text = " / ".join(codes.COMPONENT_NAMES[c] for c in sorted(floats))
+    if norms and norms == ints:
+        return f"{text}, or {names(norms)} (normalized or not)"
+    if norms:
+        text += f", or normalized {names(norms)}"
+    if ints:
+        text += f", or {names(ints)} (not normalized)"
+    return text
+
+
 class _Checker:
     """The checks of one document; every failure names the JSON path."""
 
     def __init__(self, path: Path, doc: dict):
         self.path = path
         self.doc = doc
-        self.buffer_lengths: list[int] = []
+        self.used: frozenset = frozenset()  # extensionsUsed
+        self.buffer_lengths: list[int] = []  # per buffer: its bytes, or a fallback's byteLength
+        self.fallbacks: set[int] = set()  # EXT_meshopt_compression placeholder buffers
+        self.decoded: dict[int, bytes] = {}  # bufferView -> its EXT_meshopt_compression data
 
     def fail(self, where: str, problem: str):
         raise PrepError(f"{where}: {problem}", path=str(self.path))
@@ -345,12 +490,34 @@ class _Checker:
                 self.fail(f"{where}.{key}[{k}]", f"{what} {x} does not exist")
         return v
 
+    def extension_lists(self) -> None:
+        """extensionsUsed and extensionsRequired are arrays of strings; keeps the first."""
+        for key in ("extensionsUsed", "extensionsRequired"):
+            v = self.doc.get(key, [])
+            if not isinstance(v, list):
+                self.fail(key, f"expected an array of strings, got {_what(v)}")
+            for k, name in enumerate(v):
+                if not isinstance(name, str):
+                    self.fail(f"{key}[{k}]", f"expected a string, got {_what(name)}")
+        self.used = frozenset(self.doc.get("extensionsUsed", []))
+
+    def declared(self, name: str, where: str) -> None:
+        """The extension `name`, met at `where`, is in extensionsUsed (glTF 2.0, 3.12)."""
+        if name not in self.used:
+            self.fail(where, f"{name} is used but not listed in extensionsUsed")
+
     # --- buffers, views, accessors
 
     def buffer(self, i: int, b: dict, bin_chunk: bytes | None) -> bytes:
         where = f"buffers[{i}]"
         length = self.field(b, "byteLength", where, "int", required=True)
         uri = self.field(b, "uri", where, "str")
+        if self.is_fallback(i, b, uri, bin_chunk):
+            # Only compressed views may use it (checked in buffer_view), and they are decoded
+            # from their extension's buffer: its data, if any, is never needed.
+            self.fallbacks.add(i)
+            self.buffer_lengths.append(length)
+            return b""
         if uri is None:
             if bin_chunk is None:
                 self.fail(where, "no uri, and no GLB binary chunk to refer to")
@@ -359,7 +526,21 @@ class _Checker:
             data = _uri_bytes(self.path, uri, f"{where}.uri")
         if len(data) < length:
             self.fail(where, f"holds {len(data)} bytes, byteLength says {length} (truncated file?)")
+        self.buffer_lengths.append(len(data))
         return data
+
+    def is_fallback(self, i: int, b: dict, uri: str | None, bin_chunk: bytes | None) -> bool:
+        """Whether buffers[i] is an EXT_meshopt_compression fallback: tagged so, or, in a
+        document using the extension, without uri and not the GLB binary chunk (the spec's
+        untagged placeholder `{"byteLength": N}`; only buffer 0 may be the chunk)."""
+        where = f"buffers[{i}].extensions"
+        ext = self.field(b, "extensions", f"buffers[{i}]", "object") or {}
+        tag = self.field(ext, MESHOPT, where, "object")
+        if tag is not None:
+            self.declared(MESHOPT, f"{where}.{MESHOPT}")
+            if self.field(tag, "fallback", f"{where}.{MESHOPT}", "bool"):
+                return True
+        return MESHOPT in self.used and uri is None and not (i == 0 and bin_chunk is not None)
 
     def buffer_view(self, i: int, v: dict) -> None:
         where = f"bufferViews[{i}]"
@@ -372,6 +553,85 @@ class _Checker:
         if off + length > self.buffer_lengths[buf]:
             self.fail(where, f"bytes {off}..{off + length} run past the end of buffer {buf} "
                              f"({self.buffer_lengths[buf]} bytes; truncated file?)")
+        ext = self.field(v, "extensions", where, "object") or {}
+        compressed = self.field(ext, MESHOPT, f"{where}.extensions", "object")
+        if compressed is not None:
+            self.meshopt_view(i, v, compressed)
+        elif buf in self.fallbacks:
+            self.fail(f"{where}.buffer", f"buffer {buf} is an {MESHOPT} fallback (no data to read); "
+                                         "only compressed buffer views may use it")
+
+    def meshopt_view(self, i: int, v: dict, ext: dict) -> None:
+        """bufferViews[i]'s EXT_meshopt_compression object: fields, bytes, the spec's rules."""
+        at = f"bufferViews[{i}].extensions.{MESHOPT}"
+        self.declared(MESHOPT, at)
+        buf = self.index(ext, "buffer", at, "buffers", "buffer", required=True)
+        off = self.field(ext, "byteOffset", at, "int") or 0
+        length = self.field(ext, "byteLength", at, "int", required=True)
+        stride = self.field(ext, "byteStride", at, "int", required=True)
+        count = self.field(ext, "count", at, "int", required=True)
+        mode = self.field(ext, "mode", at, "str", required=True)
+        if mode not in codes.MESHOPT_MODES:
+            self.fail(f"{at}.mode", f"{mode!r} is not a mode of {MESHOPT} ({', '.join(codes.MESHOPT_MODES)})")
+        filt = self.field(ext, "filter", at, "str")
+        if filt is not None and filt not in codes.MESHOPT_FILTERS:
+            self.fail(f"{at}.filter",
+                      f"{filt!r} is not a filter of {MESHOPT} ({', '.join(codes.MESHOPT_FILTERS)})")
+        if buf in self.fallbacks:
+            self.fail(f"{at}.buffer", f"buffer {buf} is a fallback buffer (no data); "
+                                      "the compressed bytes must lie in a buffer that holds them")
+        if off + length > self.buffer_lengths[buf]:
+            self.fail(at, f"compressed bytes {off}..{off + length} run past the end of buffer {buf} "
+                          f"({self.buffer_lengths[buf]} bytes; truncated file?)")
+        if v.get("byteStride") is not None and v["byteStride"] != stride:
+            self.fail(at, f"byteStride {stride}, the bufferView's byteStride is {v['byteStride']}")
+        if count * stride != v["byteLength"]:
+            self.fail(at, f"count {count} x byteStride {stride} = {count * stride} bytes, "
+                          f"the bufferView's byteLength is {v['byteLength']}")
+        problem = _meshopt_layout_problem(mode, filt or "NONE", count, stride)
+        if problem:
+            self.fail(at, problem)
+
+    def view_data(self, vi: int, buffers: tuple) -> tuple[bytes, int]:
+        """(bytes, offset of the view in them) of bufferViews[vi]: its buffer, or for an
+        EXT_meshopt_compression view the decoded data (decoded on first use, then kept, as
+        several accessors may share a view)."""
+        view = self.doc["bufferViews"][vi]
+        if MESHOPT not in view.get("extensions", {}):
+            return buffers[view["buffer"]], view.get("byteOffset", 0)
+        if vi not in self.decoded:
+            self.decoded[vi] = self.meshopt_decode(vi, buffers)
+        return self.decoded[vi], 0
+
+    def meshopt_decode(self, vi: int, buffers: tuple) -> bytes:
+        """bufferViews[vi]'s EXT_meshopt_compression data (checked by meshopt_view), decoded
+        and filtered: count x byteStride bytes."""
+        import almeshopt  # the compiled codec, loaded only for files that need it
+
+        at = f"bufferViews[{vi}].extensions.{MESHOPT}"
+        ext = self.doc["bufferViews"][vi]["extensions"][MESHOPT]
+        mode, count, stride = ext["mode"], ext["count"], ext["byteStride"]
+        if mode == "INDICES":
+            self.fail(at, 'mode "INDICES" is not supported (prep reads ATTRIBUTES and TRIANGLES)')
+        off = ext.get("byteOffset", 0)
+        data = bytes(buffers[ext["buffer"]][off: off + ext["byteLength"]])
+        header = _MESHOPT_HEADERS[mode]
+        if not data or data[0] != header:
+            first = f"byte 0x{data[0]:02x}" if data else "no byte (byteLength 0)"
+            self.fail(at, f"the {mode} stream starts with {first}, {MESHOPT} streams with 0x{header:02x}")
+        try:
+            if mode == "ATTRIBUTES":
+                raw = almeshopt.decode_vertex_buffer(data, count, stride, dtype=np.uint8)
+            else:
+                indices = almeshopt.decode_index_buffer(data, count)
+        except (RuntimeError, ValueError):
+            self.fail(at, f"the {mode} data ({len(data)} bytes) does not decode to {count} x {stride} bytes "
+                          "(corrupt or truncated)")
+        if mode == "TRIANGLES":
+            if stride == 2 and int(indices.max()) > 0xFFFF:
+                self.fail(at, f"index {int(indices.max())} does not fit byteStride 2")
+            return indices.astype("<u2" if stride == 2 else "<u4").tobytes()
+        return _MESHOPT_FILTERS[ext.get("filter", "NONE")](raw).tobytes()
 
     def accessor(self, i: int, a: dict) -> None:
         where = f"accessors[{i}]"
@@ -397,8 +657,9 @@ class _Checker:
             self.fail(where, f"{count} x {typ} from byteOffset {off} need {need} bytes, bufferView {vi} "
                              f"has {view['byteLength']} (truncated file?)")
 
-    def decode(self, ai: int, buffers: tuple) -> np.ndarray:
-        """Accessor `ai` (already checked) as a read-only (count, width) array."""
+    def decode(self, ai: int, buffers: tuple, *, floats: bool = False) -> np.ndarray:
+        """Accessor `ai` (already checked) as a read-only (count, width) array; normalized
+        integers as float32, and with `floats` (vertex attributes) all other integers too."""
         a = self.doc["accessors"][ai]
         dtype = codes.COMPONENT_DTYPES[a["componentType"]]
         width = codes.TYPE_WIDTHS[a["type"]]
@@ -409,8 +670,8 @@ class _Checker:
             out = np.zeros((count, width), dtype)  # glTF: an accessor without a view is zeros
         else:
             view = self.doc["bufferViews"][a["bufferView"]]
-            buf = buffers[view["buffer"]]
-            off = view.get("byteOffset", 0) + a.get("byteOffset", 0)
+            buf, off = self.view_data(a["bufferView"], buffers)
+            off += a.get("byteOffset", 0)
             item = dtype.itemsize * width
             stride = view.get("byteStride") or item
             need = off + stride * (count - 1) + item if count else off
@@ -421,9 +682,11 @@ class _Checker:
             else:
                 rows = np.lib.stride_tricks.as_strided(raw, shape=(count, item), strides=(stride, 1))
                 out = rows.copy().view(dtype).reshape(count, width)
-            if a.get("normalized") and dtype.kind in "iu":
-                top = float(np.iinfo(dtype).max)
-                out = np.maximum(out.astype(np.float32) / top, -1.0)
+        if a.get("normalized") and dtype.kind in "iu":
+            top = np.float32(np.iinfo(dtype).max)
+            out = np.maximum(out.astype(np.float32) / top, np.float32(-1.0))
+        elif floats and dtype.kind in "iu":
+            out = out.astype(np.float32)  # KHR_mesh_quantization's plain integers: the value itself
         out.flags.writeable = False
         return out
 
@@ -514,8 +777,11 @@ class _Checker:
             at = f"{where}.attributes.{name}"
             ai = self.index(attrs, name, f"{where}.attributes", "accessors", "accessor")
             acc = self.doc["accessors"][ai]
-            if name in _ATTRIBUTES:
-                self.attribute(name, ai, _ATTRIBUTES[name], at, buffers, arrays)
+            kind = "TEXCOORD" if _TEXCOORD.fullmatch(name) else name
+            if kind in _ATTRIBUTES:
+                quantized = codes.KHR_MESH_QUANTIZATION in self.used
+                self.attribute(name, ai, (_QUANTIZED if quantized else _ATTRIBUTES)[kind], at, buffers, arrays,
+                               wider=None if quantized else _QUANTIZED[kind])
             counts[name] = (ai, acc["count"])
         if "POSITION" in counts:
             pa, n = counts["POSITION"]
@@ -544,22 +810,28 @@ class _Checker:
             self.fail(at, f"accessor {ii}: index {int(idx.max())} out of range "
                           f"({counts['POSITION'][1]} vertices)")
 
-    def attribute(self, name: str, ai: int, spec: tuple, at: str, buffers: tuple, arrays: dict) -> None:
+    def attribute(self, name: str, ai: int, spec: tuple, at: str, buffers: tuple, arrays: dict,
+                  wider: tuple | None = None) -> None:
         """Accessor `ai`, used as attribute `name`, has a component type and type that
-        `spec` (floats, normalized integers, types) allows; decoded into `arrays`."""
-        floats, unorms, types = spec
+        `spec` (floats, normalized integers, plain integers, types) allows; decoded into
+        `arrays` as float32. `wider`: what KHR_mesh_quantization would allow, named in the
+        message where it would have allowed the accessor."""
+        floats, norms, ints, types = spec
         acc = self.doc["accessors"][ai]
         ctype = acc["componentType"]
-        if not (ctype in floats or (ctype in unorms and acc.get("normalized"))):
-            allowed = "FLOAT" + (", or normalized " + " / ".join(codes.COMPONENT_NAMES[c] for c in sorted(unorms))
-                                 if unorms else "")
-            norm = " (not normalized)" if ctype in unorms else ""
-            self.fail(at, f"accessor {ai} is {codes.COMPONENT_NAMES[ctype]}{norm}; "
-                          f"{name} must be {allowed}")
+        normalized = bool(acc.get("normalized"))
+        if not _allows(spec, ctype, normalized):
+            what = codes.COMPONENT_NAMES[ctype]
+            if ctype in (norms | ints) - floats:
+                what += " (normalized)" if normalized else " (not normalized)"
+            hint = ""
+            if wider is not None and _allows(wider, ctype, normalized):
+                hint = f" (this type only with {codes.KHR_MESH_QUANTIZATION} in extensionsUsed)"
+            self.fail(at, f"accessor {ai} is {what}; {name} must be {_allowed(spec)}{hint}")
         if acc["type"] not in types:
             self.fail(at, f"accessor {ai} is {acc['type']}; {name} must be {' or '.join(types)}")
         if ai not in arrays:
-            arrays[ai] = self.decode(ai, buffers)
+            arrays[ai] = self.decode(ai, buffers, floats=True)
 
     def node(self, i: int, n: dict, buffers: tuple, arrays: dict) -> None:
         where = f"nodes[{i}]"

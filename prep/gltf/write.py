@@ -4,12 +4,14 @@ In:  a `prep.mesh.part.Scene`: millimetres, 4x4 column-vector node matrices, lin
      per-face material presets (`prep.materials.presets`).
 Out: the file(s), written atomically and byte-for-byte reproducibly, and a dict of byte
      counts {"POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices", "images", "json",
-     "total"} (accessor and image data without alignment padding; the padded JSON chunk;
-     the file size, both files for .gltf), plus "_DEVIATION" where that is written; on
-     request, each full-resolution mesh's `MeshLayout` (for files written beside it).
-Units: metres in the file, as glTF requires. Vertex positions are float32 relative to each
-part's own origin (its bounding-box centre rounded to whole millimetres), and that offset is
-folded into the translation of every node that places the part.
+     "total"} (accessor and image data without alignment padding, compressed where coded;
+     the padded JSON chunk; the file size, both files for .gltf), plus "_DEVIATION" where
+     that is written; on request, each full-resolution mesh's `MeshLayout` (for files
+     written beside it, and the report's position grid).
+Units: metres in the file, as glTF requires. Vertex positions are relative to each part's
+own origin (its bounding-box centre rounded to whole millimetres), float32 metres or grid
+integers, and that offset (and the grid's step) is folded into the transform of every node
+that places the part.
 
 Layout of the file:
   * nodes: the `scene.nodes` tree in depth-first preorder from `scene.roots`, with the node
@@ -44,10 +46,24 @@ Layout of the file:
     in order of first appearance; one material per distinct pair across the file, named by
     the preset and the sRGB hex ("metallic_paint #8a0b0b"; a plain material by the hex
     alone, #rrggbbaa when translucent).
-  * per primitive: POSITION and NORMAL (float32) of just the vertices it uses, TEXCOORD_0
-    and TANGENT only where the part carries them and the primitive's material uses them
+  * per primitive: POSITION and NORMAL of just the vertices it uses, TEXCOORD_0 and TANGENT
+    only where the part carries them and the primitive's material uses them
     (`Preset.needs`), indices uint16 when they fit, else uint32; each in its own 4-byte
-    aligned buffer view of the one buffer. With `scene.deviation_attribute`, also
+    aligned buffer view of the one buffer (elements padded to 4 bytes, glTF's rule).
+  * quantization (`scene.quantize`, KHR_mesh_quantization, required where used): a part's
+    positions on the integer grid (normalized SHORT or BYTE) that its deviation budget allows, the
+    budget being `extras["prep"]` tolerance_mm minus max_deviation_mm (`prep.gltf.quantize`);
+    every node placing the mesh (levels and instances too) carries the grid step times
+    32767 (127) as its scale. Where no integer type fits, float32, on a power-of-two grid when compressing.
+    The mesh extras' max_deviation_mm then includes what the grid moved the vertices
+    (`position_quantization_mm`). Normals and tangents as normalized BYTE, texture
+    coordinates as normalized UNSIGNED_SHORT (SHORT where some are negative) over the
+    file's power of two R (`quantize.texcoord_range`), by which every texture tiling is
+    multiplied (`mm_per_repeat` * R). Without it, float32 metres and floats throughout.
+  * compression (`scene.compress` "meshopt", EXT_meshopt_compression): vertex and index
+    views coded by meshoptimizer (`_compress`); their plain data in a fallback buffer that
+    holds none (the extension then required), or, with `scene.compress_fallback`, in the
+    file too. With `scene.deviation_attribute`, also
     _DEVIATION (float32 SCALAR, mm: per vertex the largest `Part.triangle_deviation` of the
     primitive's triangles there, -1 where none was measured); the levels leave it out.
   * vertex order for the GPU (meshoptimizer, through almeshopt): each primitive's triangles
@@ -85,7 +101,7 @@ import numpy as np
 from prep import __version__
 from prep.atomic import write_atomically, write_set_atomically
 from prep.errors import PrepError
-from prep.gltf import codes
+from prep.gltf import codes, quantize
 from prep.gltf.codes import MM_TO_M
 from prep.mesh.part import Part, Scene
 
@@ -128,6 +144,12 @@ def write_glb(scene: Scene, path: str | os.PathLike, *, extras: dict | None = No
 
 
 _TYPES = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4"}
+_COMPONENTS = {np.dtype("<f4"): codes.FLOAT, np.dtype("<u2"): codes.UNSIGNED_SHORT,
+               np.dtype("<u4"): codes.UNSIGNED_INT, np.dtype("<i1"): codes.BYTE,
+               np.dtype("<i2"): codes.SHORT, np.dtype("<u1"): codes.UNSIGNED_BYTE}
+# Attributes whose integer types need KHR_mesh_quantization (but TEXCOORD_0 as normalized
+# UNSIGNED_BYTE / UNSIGNED_SHORT is core glTF).
+_ATTRIBUTE_KINDS = ("POSITION", "NORMAL", "TANGENT", "TEXCOORD_0")
 EXT_MESH_GPU_INSTANCING = codes.EXT_MESH_GPU_INSTANCING
 DEVIATION = "_DEVIATION"  # application-specific attributes start with "_" (glTF 2.0, 3.7.2.1)
 DEVIATION_UNMEASURED = -1.0  # _DEVIATION of a vertex none of whose triangles was measured
@@ -147,13 +169,32 @@ class MeshLayout:
         triangles: (T,) int64 indices into `Part.triangles` in the written order: primitive
             0's triangles first, each primitive's in its index order (the vertex-cache
             order, not the part's), degenerate ones left out.
+        position_step_mm: the grid the positions were rounded to, mm (`prep.gltf.quantize.Grid`),
+            None where they are float32 metres as computed.
+        position_unit_m: metres per POSITION unit as a reader dequantizes it: 1 for float32
+            metres, the grid step in metres times 32767 (127) for normalized SHORT (BYTE)
+            (the scale of the nodes placing the mesh).
+        position_error_mm: the largest distance a vertex moved by being written (the
+            quantization grid, or float32 rounding), mm; the part's deviation as written is
+            at most its measured deviation plus this (`prep.gltf.quantize`).
     """
+
+    def position_frame(self, p_mm: np.ndarray) -> np.ndarray:
+        """(n, 3) float32: points `p_mm` (mm, part frame) in the frame the POSITION values
+        are in (before any node transform), as the writer computes them."""
+        p_mm = np.asarray(p_mm, dtype=np.float64)
+        if self.position_unit_m == 1.0:
+            return ((p_mm - self.origin_mm) * MM_TO_M).astype("<f4")
+        return ((p_mm - self.origin_mm) / (self.position_unit_m / MM_TO_M)).astype("<f4")
 
     mesh: int
     part: int
     name: str
     origin_mm: np.ndarray
     triangles: np.ndarray
+    position_step_mm: float | None = None
+    position_unit_m: float = 1.0
+    position_error_mm: float = 0.0
 
 
 class _Builder:
@@ -182,14 +223,33 @@ class _Builder:
         self._sampler_index: dict[tuple, int] = {}
         self._material_index: dict[tuple, int] = {}
         self._material_names: set[str] = set()
-        self._mesh_of_part: dict[int, tuple[int | None, np.ndarray]] = {}
+        self._mesh_of_part: dict[int, tuple[int | None, np.ndarray, float]] = {}
         self._lods_of_part: dict[int, tuple[list[int], list[float]]] = {}
+        # Delivery (Scene.quantize / compress): integer attributes, meshopt-coded views.
+        self.quantize = False
+        self.compress = "none"
+        self.compress_fallback = False
+        self.uv_range = 1.0  # texture coordinates are written as uv / uv_range (quantize)
+        # Per buffer view, what the meshopt codec needs: (byteStride, count, mode, vertices)
+        # for vertex and index views, None for those it leaves alone (images, instances).
+        self.view_codec: list[tuple[int, int, str, int] | None] = []
+        self.view_data: list[tuple[bytes, str | None]] = []  # each view's bytes and kind
+        self.view_filtered: list[tuple[str, bytes] | None] = []
 
-    def add_view(self, data: np.ndarray | bytes, target: int | None, kind: str | None) -> int:
+    def add_view(self, data: np.ndarray | bytes, target: int | None, kind: str | None, *,
+                 stride: int = 0, codec: tuple[int, int, str, int] | None = None,
+                 filtered: tuple[str, bytes] | None = None) -> int:
+        """A view of `data`; `codec` as `view_codec` holds it; `filtered`: (filter, the bytes
+        the meshopt codec is to code instead, which that filter decodes to `data`)."""
         raw = data if isinstance(data, bytes) else data.tobytes()
         view = {"buffer": 0, "byteLength": len(raw)}
         if target is not None:  # image views have none: the spec forbids a target there
             view["target"] = target
+        if stride:
+            view["byteStride"] = stride
+        self.view_codec.append(codec)
+        self.view_data.append((raw, kind))
+        self.view_filtered.append(filtered)
         if self.length:
             view["byteOffset"] = self.length
         self.buffer_views.append(view)
@@ -205,11 +265,39 @@ class _Builder:
             self.counts[kind] = self.counts.get(kind, 0) + len(raw)
         return len(self.buffer_views) - 1
 
-    def add_accessor(self, data: np.ndarray, target: int | None, kind: str | None, **fields) -> int:
-        component = {np.dtype("<f4"): codes.FLOAT, np.dtype("<u2"): codes.UNSIGNED_SHORT,
-                     np.dtype("<u4"): codes.UNSIGNED_INT}[data.dtype]
-        accessor = {"bufferView": self.add_view(data, target, kind), "componentType": component,
-                    "count": len(data), "type": _TYPES[data.shape[1] if data.ndim == 2 else 1], **fields}
+    def add_accessor(self, data: np.ndarray, target: int | None, kind: str | None, *,
+                     vertices: int = 0, filtered: tuple[str, np.ndarray] | None = None, **fields) -> int:
+        """An accessor over a new view of `data` ((n,) indices or (n, k) attributes);
+        `vertices`: for indices, how many vertices they address (the index codec's bound).
+        Vertex attributes whose element is not a multiple of 4 bytes (VEC3 of BYTE or
+        SHORT) are padded to the next one, since glTF aligns every element to 4 bytes."""
+        component = _COMPONENTS[data.dtype]
+        width = data.shape[1] if data.ndim == 2 else 1
+        stride = 0
+        codec = None
+        if target == codes.ARRAY_BUFFER:
+            item = data.dtype.itemsize * width
+            stride = item + (-item % 4)
+            if stride != item:
+                padded = np.zeros((len(data), stride), dtype=np.uint8)
+                padded[:, :item] = np.ascontiguousarray(data).view(np.uint8).reshape(len(data), item)
+                data = padded
+            else:
+                stride = 0  # tightly packed: glTF leaves byteStride out
+            codec = (stride or item, len(data), "ATTRIBUTES", 0)
+        elif target == codes.ELEMENT_ARRAY_BUFFER:
+            codec = (data.dtype.itemsize, len(data), "TRIANGLES", vertices)
+        if filtered is not None:
+            assert stride == 0 and filtered[1].nbytes == data.nbytes, "a filter's words replace the data"
+            filtered = (filtered[0], np.ascontiguousarray(filtered[1]).tobytes())
+        accessor = {"bufferView": self.add_view(data, target, kind, stride=stride, codec=codec,
+                                                filtered=filtered),
+                    "componentType": component, "count": len(data), "type": _TYPES[width], **fields}
+        core = component == codes.FLOAT or (
+            kind == "TEXCOORD_0" and fields.get("normalized")
+            and component in (codes.UNSIGNED_BYTE, codes.UNSIGNED_SHORT))
+        if kind in _ATTRIBUTE_KINDS and not core:
+            self.extensions.add(codes.KHR_MESH_QUANTIZATION)
         self.accessors.append(accessor)
         return len(self.accessors) - 1
 
@@ -258,20 +346,24 @@ class _Builder:
             index = self._texture_index[key] = len(self.textures) - 1
         return index
 
-    def mesh(self, scene: Scene, part_index: int) -> tuple[int | None, np.ndarray]:
-        """(mesh index or None when the part has no triangles left, part origin in mm)."""
+    def mesh(self, scene: Scene, part_index: int) -> tuple[int | None, np.ndarray, float]:
+        """(mesh index or None when the part has no triangles left, part origin in mm,
+        metres per POSITION unit: the uniform scale every node placing the mesh carries)."""
         if part_index not in self._mesh_of_part:
             assert 0 <= part_index < len(scene.parts), f"node references part {part_index}"
             extras = scene.part_extras[part_index] if scene.part_extras else None
             levels = scene.part_lods[part_index] if scene.part_lods else ()
             two = bool(scene.double_sided[part_index]) if scene.double_sided else False
             part = scene.parts[part_index]
-            mesh, origin, lods, written = _add_mesh(self, part, scene.materials, extras,
-                                                    tuple(p for p, _ in levels), two)
-            self._mesh_of_part[part_index] = (mesh, origin)
+            mesh, origin, lods, written, grid = _add_mesh(self, part, scene.materials, extras,
+                                                          tuple(p for p, _ in levels), two)
+            scale = grid.scale_m if grid is not None else 1.0
+            self._mesh_of_part[part_index] = (mesh, origin, scale)
             if mesh is not None:
-                self.layout.append(MeshLayout(mesh=mesh, part=part_index, name=part.name,
-                                              origin_mm=origin, triangles=written))
+                self.layout.append(MeshLayout(
+                    mesh=mesh, part=part_index, name=part.name, origin_mm=origin, triangles=written,
+                    position_step_mm=grid.step_mm, position_unit_m=grid.scale_m,
+                    position_error_mm=grid.error_mm))
             self._lods_of_part[part_index] = (lods, [c for _, c in levels])
         return self._mesh_of_part[part_index]
 
@@ -308,6 +400,16 @@ def _build(scene: Scene, extras: dict | None, layout: list | None = None) -> tup
     b = _Builder()
     b.mm_per_repeat = float(scene.mm_per_repeat)
     b.deviation = bool(scene.deviation_attribute)
+    b.quantize = bool(scene.quantize)
+    assert scene.compress in ("none", "meshopt"), scene.compress
+    b.compress, b.compress_fallback = scene.compress, bool(scene.compress_fallback)
+    if b.quantize:
+        reach = max((float(np.abs(p.texcoord).max()) for p in scene.parts
+                     if p.texcoord is not None and len(p.texcoord) and np.isfinite(p.texcoord).all()),
+                    default=0.0)
+        b.uv_range = quantize.texcoord_range(reach)
+        # Texture coordinates are written as uv / uv_range: every tiling grows by as much.
+        b.mm_per_repeat *= b.uv_range
     assert scene.up_axis in ("y", "z"), scene.up_axis
     up = _Z_UP_TO_Y_UP if scene.up_axis == "z" else None
     if scene.gpu_instancing_min > 0:
@@ -340,17 +442,99 @@ def _build(scene: Scene, extras: dict | None, layout: list | None = None) -> tup
                         ("accessors", b.accessors), ("bufferViews", b.buffer_views)):
         if values:
             doc[key] = values
+    buffers = [{"byteLength": b.length}] if b.length else []
+    if b.compress == "meshopt" and any(c is not None for c in b.view_codec):
+        buffers = _compress(b)
     if b.extensions:
-        # Used, not required: every material keeps a complete core fallback.
+        # The materials' extensions are used, not required: each keeps a complete core
+        # fallback.
         doc["extensionsUsed"] = sorted(b.extensions)
-    if EXT_MESH_GPU_INSTANCING in b.extensions:
-        # No fallback there: a viewer that ignored it would draw one copy at the node.
-        doc["extensionsRequired"] = [EXT_MESH_GPU_INSTANCING]
-    if b.length:
-        doc["buffers"] = [{"byteLength": b.length}]
+    # No fallback for these: a viewer that ignored instancing would draw one copy at the
+    # node, one that ignored quantization would read integers as floats, and compressed
+    # views without fallback data hold nothing it could read.
+    required = [e for e in (EXT_MESH_GPU_INSTANCING, codes.KHR_MESH_QUANTIZATION) if e in b.extensions]
+    if codes.EXT_MESHOPT_COMPRESSION in b.extensions and not b.compress_fallback:
+        required.append(codes.EXT_MESHOPT_COMPRESSION)
+    if required:
+        doc["extensionsRequired"] = sorted(required)
+    if buffers:
+        doc["buffers"] = buffers
     if layout is not None:
         layout.extend(b.layout)
     return doc, b.chunks, b.counts
+
+
+def _compress(b: _Builder) -> list[dict]:
+    """Code every vertex and index view with meshoptimizer's codecs (EXT_meshopt_compression):
+    lay the buffer out again and return the file's buffers. Buffer 0 (the GLB's binary chunk)
+    holds the coded streams and the views the codec leaves alone (images, instance
+    transforms); the coded views' own ranges point into the fallback: with
+    `b.compress_fallback` the plain data, also in buffer 0, for viewers without the
+    extension; without it, buffer 1, which holds no data (the extension's `fallback`).
+
+    Vertex streams use the codec's version 0, the one the extension specifies. Positions on
+    a float grid go through the EXPONENTIAL filter (`prep.gltf.quantize.exponent_words`);
+    normals and tangents, already 8-bit integers, through none."""
+    import almeshopt
+
+    chunks: list[bytes] = []
+    length = 0
+
+    def put(raw: bytes) -> int:
+        nonlocal length
+        at = length
+        chunks.append(raw)
+        pad = -len(raw) % 4
+        if pad:
+            chunks.append(bytes(pad))
+        length += len(raw) + pad
+        return at
+
+    counts = {k: 0 for k in b.counts}
+    fallback_length = 0
+    for view, codec, (raw, kind), filtered in zip(b.buffer_views, b.view_codec, b.view_data, b.view_filtered):
+        if codec is None:
+            at = put(raw)
+            view.pop("byteOffset", None)
+            if at:
+                view["byteOffset"] = at
+            if kind is not None:
+                counts[kind] = counts.get(kind, 0) + len(raw)
+            continue
+        stride, count, mode, vertices = codec
+        if mode == "ATTRIBUTES":
+            words = raw if filtered is None else filtered[1]
+            coded = almeshopt.encode_vertex_buffer(
+                np.frombuffer(words, dtype=np.uint8).reshape(count, stride), version=0)
+        else:
+            idx = np.frombuffer(raw, dtype="<u2" if stride == 2 else "<u4").astype(np.uint32)
+            coded = almeshopt.encode_index_buffer(idx, max(vertices, 1))
+        ext = {"buffer": 0, "byteLength": len(coded), "byteStride": stride, "count": count, "mode": mode}
+        if filtered is not None:
+            ext["filter"] = filtered[0]
+        at = put(coded)
+        if at:
+            ext["byteOffset"] = at
+        view.setdefault("extensions", {})[codes.EXT_MESHOPT_COMPRESSION] = ext
+        view.pop("byteOffset", None)
+        if b.compress_fallback:
+            at = put(raw)
+            if at:
+                view["byteOffset"] = at
+        else:
+            view["buffer"] = 1
+            if fallback_length:
+                view["byteOffset"] = fallback_length
+            fallback_length += len(raw) + (-len(raw) % 4)
+        if kind is not None:
+            counts[kind] = counts.get(kind, 0) + len(coded) + (len(raw) if b.compress_fallback else 0)
+    b.chunks, b.length, b.counts = chunks, length, counts
+    b.extensions.add(codes.EXT_MESHOPT_COMPRESSION)
+    buffers = [{"byteLength": length}]
+    if fallback_length:
+        buffers.append({"byteLength": fallback_length,
+                        "extensions": {codes.EXT_MESHOPT_COMPRESSION: {"fallback": True}}})
+    return buffers
 
 
 def _json_bytes(doc: dict) -> bytes:
@@ -387,12 +571,12 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None =
         out: dict = {}
         if node.name:
             out["name"] = node.name
-        mesh, origin = (None, None) if node.part is None else b.mesh(scene, node.part)
+        mesh, origin, unit = (None, None, 1.0) if node.part is None else b.mesh(scene, node.part)
         if collapse and mesh is not None and not node.children and node.part in collapse:
             continue
         if mesh is not None and not node.children:
             out["mesh"] = mesh
-            matrix = _times_translation(matrix, origin)
+            matrix = _placing(matrix, origin, unit)
         out.update(_trs(matrix, what))
         index = len(b.nodes)
         b.nodes.append(out)
@@ -402,7 +586,7 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None =
             carrier: dict = {"mesh": mesh}
             if scene.parts[node.part].name:
                 carrier["name"] = scene.parts[node.part].name
-            carrier.update(_trs(_times_translation(np.eye(4), origin), what))
+            carrier.update(_trs(_placing(np.eye(4), origin, unit), what))
             out["children"] = [len(b.nodes)]
             b.nodes.append(carrier)
             b.attach(scene, node.part, carrier)
@@ -413,6 +597,16 @@ def _add_node_tree(b: _Builder, scene: Scene, root: int, up: np.ndarray | None =
         for child in reversed(node.children):
             stack.append((child, index, ancestors + (i,)))
     return out_root
+
+
+def _placing(matrix: np.ndarray, origin_mm: np.ndarray, unit_m: float) -> np.ndarray:
+    """The transform of a node that places a mesh whose POSITION values are `unit_m`
+    metres each, relative to the part origin: matrix @ T(origin) @ S(unit_m); the scale is
+    what dequantizes integer positions (KHR_mesh_quantization), 1 for float32 metres."""
+    out = _times_translation(matrix, origin_mm)
+    if unit_m != 1.0:
+        out[:3, :3] = out[:3, :3] * unit_m
+    return out
 
 
 def _times_translation(matrix: np.ndarray, offset_mm: np.ndarray) -> np.ndarray:
@@ -469,10 +663,10 @@ def _add_instancing_node(b: _Builder, scene: Scene, part: int,
     EXT_mesh_gpu_instancing (see the module docstring); its index, or None where the part
     has no mesh. `mirrored`: every world in `placed` mirrors (det < 0); the node then
     carries scale (1, -1, 1) and each instance the rest, a rotation."""
-    mesh, origin = b.mesh(scene, part)
+    mesh, origin, unit = b.mesh(scene, part)
     if mesh is None:
         return None
-    worlds = [_times_translation(world, origin) for _, world in placed]
+    worlds = [_placing(world, origin, unit) for _, world in placed]
     t_mm = np.array([w[:3, 3] for w in worlds])
     # As the part origin: float32 then holds the instances' offsets from a nearby point.
     centre = np.round((t_mm.min(axis=0) + t_mm.max(axis=0)) / 2) + 0.0
@@ -500,9 +694,10 @@ def _add_instancing_node(b: _Builder, scene: Scene, part: int,
         frame[1, 1] = -1.0
     node.update(_trs(frame, "the instancing node"))
     b.nodes.append(node)
+    index = len(b.nodes) - 1  # before attach, which appends the levels' nodes after it
     b.attach(scene, part, node)
     b.extensions.add(EXT_MESH_GPU_INSTANCING)
-    return len(b.nodes) - 1
+    return index
 
 
 def _trs(matrix_mm: np.ndarray, what: str) -> dict:
@@ -573,12 +768,15 @@ def _quaternion_xyzw(r: np.ndarray) -> np.ndarray:
 
 def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | None = None,
               lods: tuple = (), double_sided: bool = False
-              ) -> tuple[int | None, np.ndarray, list[int], np.ndarray]:
+              ) -> tuple[int | None, np.ndarray, list[int], np.ndarray, "quantize.Grid | None"]:
     """Add the mesh of `part` and one mesh per level in `lods` (Parts over the same
     vertices, `prep.mesh.lod`); return (mesh index or None, origin mm, the levels' mesh
-    indices, the written triangles as `MeshLayout.triangles` holds them). A level's
-    primitives reuse the full mesh's vertex accessors: it adds only an index buffer.
-    Triangles and vertices go in the GPU's order (the module docstring's "vertex order")."""
+    indices, the written triangles as `MeshLayout.triangles` holds them, the positions'
+    `prep.gltf.quantize.Grid` or None without a mesh). A level's primitives reuse the full
+    mesh's vertex accessors: it adds only an index buffer. Triangles and vertices go in
+    the GPU's order (the module docstring's "vertex order"). With `b.quantize`, attributes
+    are integers (the module docstring's "quantization") and `extras["prep"]`'s deviation
+    is raised by what the positions' grid moved the vertices."""
     tris = np.asarray(part.triangles, dtype=np.int64)
     tri_face = np.asarray(part.triangle_face)
     n_vertices = len(part.positions)
@@ -590,7 +788,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     keep = _nondegenerate(tris)
     tris, tri_face = tris[keep], tri_face[keep]
     if not len(tris):
-        return None, np.zeros(3), [], np.zeros(0, dtype=np.int64)  # a mesh needs >= 1 primitive
+        return None, np.zeros(3), [], np.zeros(0, dtype=np.int64), None  # a mesh needs >= 1 primitive
 
     positions = np.asarray(part.positions, dtype=np.float64)
     # Boolean masks instead of np.unique: O(n) rather than a sort, which dominated on
@@ -603,6 +801,16 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     lo, hi = used_all.min(axis=0), used_all.max(axis=0)
     # Rounded so that the origin, hence the float32 data, doesn't wobble with the last bits.
     origin = np.round((lo + hi) / 2) + 0.0
+    grid = _position_grid(b, positions, in_use, origin, extras)
+    if grid.step_mm is not None and extras and isinstance(extras.get("prep"), dict):
+        # The deviation of the file as written (see prep.gltf.quantize for why a sum bounds it).
+        prep_extras = dict(extras["prep"])
+        prep_extras["position_quantization_mm"] = grid.error_mm
+        if isinstance(prep_extras.get("max_deviation_mm"), (int, float)):
+            prep_extras["max_deviation_mm"] = float(prep_extras["max_deviation_mm"]) + grid.error_mm
+        extras = dict(extras, prep=prep_extras)
+    grid_row = np.full(n_vertices, -1, dtype=np.int64)  # part vertex -> row of grid.values
+    grid_row[in_use] = np.arange(int(in_use.sum()))
 
     keys, face_group = primitive_keys(part)
     group = face_group[tri_face]
@@ -634,7 +842,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
         vertices = np.empty_like(used)  # part vertex of each primitive vertex, first use first
         vertices[fetch] = used
         p_mm = positions[vertices]
-        pos = ((p_mm - origin) * MM_TO_M).astype("<f4")
+        pos = grid.values[grid_row[vertices]]
         nrm = _unit_normals(np.asarray(part.normals)[vertices], p_mm, local)
         idx = local.astype("<u2" if len(used) <= UINT16_MAX_VERTICES else "<u4").reshape(-1)
         rgba = tuple(_f32_float(v) for v in keys[g][:4])
@@ -642,27 +850,42 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
         # What the primitive's material samples decides which attributes it gets; a part
         # without materials writes what it carries.
         want = preset.needs if preset is not None else None
+        if pos.dtype.kind == "i":  # normalized; min / max in the stored integers (the spec's)
+            pos_fields = {"normalized": True, "min": [int(v) for v in pos.min(axis=0)],
+                          "max": [int(v) for v in pos.max(axis=0)]}
+        else:
+            pos_fields = {"min": [float(v) for v in pos.min(axis=0)], "max": [float(v) for v in pos.max(axis=0)]}
         attributes = {
-            "POSITION": b.add_accessor(pos, codes.ARRAY_BUFFER, "POSITION",
-                                       min=[float(v) for v in pos.min(axis=0)],
-                                       max=[float(v) for v in pos.max(axis=0)]),
-            "NORMAL": b.add_accessor(nrm, codes.ARRAY_BUFFER, "NORMAL"),
+            "POSITION": b.add_accessor(pos, codes.ARRAY_BUFFER, "POSITION", **pos_fields,
+                                       filtered=None if grid.exponent_words is None else
+                                       ("EXPONENTIAL", grid.exponent_words[grid_row[vertices]])),
+            "NORMAL": (b.add_accessor(quantize.unit_snorm8(nrm), codes.ARRAY_BUFFER, "NORMAL", normalized=True)
+                       if b.quantize else b.add_accessor(nrm, codes.ARRAY_BUFFER, "NORMAL")),
         }
         if part.texcoord is not None and (want is None or want.texcoord):
             uv = np.asarray(part.texcoord, dtype=np.float64)[vertices]
             if not np.isfinite(uv).all():
                 raise PrepError(f"part {part.name!r} has non-finite texture coordinates")
-            attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), codes.ARRAY_BUFFER, "TEXCOORD_0")
+            if b.quantize:
+                _, quv = quantize.texcoords(uv, b.uv_range)
+                attributes["TEXCOORD_0"] = b.add_accessor(quv, codes.ARRAY_BUFFER, "TEXCOORD_0", normalized=True)
+            else:
+                attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), codes.ARRAY_BUFFER, "TEXCOORD_0")
         if part.tangent is not None and (want is None or want.tangent):
-            attributes["TANGENT"] = b.add_accessor(_tangents(np.asarray(part.tangent)[vertices], nrm),
-                                                   codes.ARRAY_BUFFER, "TANGENT")
+            tan = _tangents(np.asarray(part.tangent)[vertices], nrm)
+            if b.quantize:  # xyz unit, w exactly +-1: both hold in normalized BYTE
+                attributes["TANGENT"] = b.add_accessor(
+                    np.column_stack([quantize.unit_snorm8(tan[:, :3]), quantize.snorm8(tan[:, 3:])]),
+                    codes.ARRAY_BUFFER, "TANGENT", normalized=True)
+            else:
+                attributes["TANGENT"] = b.add_accessor(tan, codes.ARRAY_BUFFER, "TANGENT")
         if b.deviation and part.triangle_deviation is not None:
             dev = np.asarray(part.triangle_deviation)[written[rows]]
             attributes[DEVIATION] = b.add_accessor(_vertex_deviation(dev, local, len(used)),
                                                    codes.ARRAY_BUFFER, DEVIATION)
         primitives.append({
             "attributes": attributes,
-            "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices"),
+            "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices", vertices=len(used)),
             "material": b.material(rgba, preset, double_sided),
         })
         by_group[int(g)] = (primitives[-1], used, fetch)
@@ -694,13 +917,33 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
             # _DEVIATION tells of the full mesh's triangles, not of the level's: left out.
             shared = {k: v for k, v in prim["attributes"].items() if k != DEVIATION}
             lod_prims.append({"attributes": shared, "material": prim["material"],
-                              "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices")})
+                              "indices": b.add_accessor(idx, codes.ELEMENT_ARRAY_BUFFER, "indices",
+                                                        vertices=len(used))})
         lod_mesh: dict = {"primitives": lod_prims}
         if part.name:
             lod_mesh["name"] = f"{part.name} LOD{k}"
         b.meshes.append(lod_mesh)
         lod_meshes.append(len(b.meshes) - 1)
-    return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes, written
+    return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes, written, grid
+
+
+def _position_grid(b: _Builder, positions: np.ndarray, in_use: np.ndarray, origin: np.ndarray,
+                   extras: dict | None) -> "quantize.Grid":
+    """How the part's used vertices (`in_use`, part order) are written: on the integer grid
+    that its deviation budget (`extras["prep"]`: tolerance_mm - max_deviation_mm) allows
+    where `b.quantize`, else float32 metres."""
+    used = positions[in_use]
+    prep_extras = (extras or {}).get("prep") if isinstance(extras, dict) else None
+    budget = 0.0
+    if b.quantize and isinstance(prep_extras, dict):
+        tol, dev = prep_extras.get("tolerance_mm"), prep_extras.get("max_deviation_mm")
+        if isinstance(tol, (int, float)) and isinstance(dev, (int, float)) and math.isfinite(tol):
+            budget = float(tol) - float(dev)
+    if budget > 0:
+        # Compressed, the coarsest step the budget allows codes in the fewest bytes;
+        # uncompressed, the bytes are the type's whatever the step, so the finest is free.
+        return quantize.position_grid(used, origin, budget, coarse=b.compress != "none")
+    return quantize.float_positions(used, origin)
 
 
 def primitive_keys(part: Part) -> tuple[np.ndarray, np.ndarray]:

@@ -148,6 +148,14 @@ class Scene:
         gpu_instancing_min: a part placed by at least this many leaf nodes is written as
             one node with EXT_mesh_gpu_instancing (0: never); as two where some of the
             placements mirror it (`prep.gltf.write`).
+        quantize: whether the writer gives the vertex attributes integer types
+            (KHR_mesh_quantization): positions on a grid each part's deviation budget
+            allows (`prep.gltf.quantize`), 8-bit normals and tangents, 16-bit texture
+            coordinates.
+        compress: "none" or "meshopt": the writer codes vertex and index data with
+            EXT_meshopt_compression.
+        compress_fallback: with compress, the plain data is written too, for viewers
+            without the extension (larger than writing none).
     """
 
     source: str
@@ -164,3 +172,6 @@ class Scene:
     double_sided: tuple = ()
     deviation_attribute: bool = False
     gpu_instancing_min: int = 0
+    quantize: bool = False
+    compress: str = "none"
+    compress_fallback: bool = False

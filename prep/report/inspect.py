@@ -16,9 +16,11 @@ Out: OUT/<stem>.inspect.json (`sidecar_path`), UTF-8 JSON, written atomically; i
      Arrays are {"dtype": "float32", "shape": [...], "base64": little-endian raw bytes}.
      Also `worst_triangle` / `worst_centroid_mm`, which report.json's worst_deviation_at_mm
      takes, so that the report and the sidecar name the same triangle.
-Units: deviations in mm; positions (worst_m, the edge segments) in each mesh's POSITION frame:
-     glTF metres relative to the part's origin (`MeshLayout.origin_mm`), as the accessors hold
-     them, before any node transform or the Y-up turn.
+Units: deviations in mm; positions (worst_m, the edge segments) in each mesh's POSITION frame,
+     as the accessors hold them, before any node transform or the Y-up turn: glTF metres
+     relative to the part's origin (`MeshLayout.origin_mm`), or, where the positions are
+     quantized, units of the grid step (`MeshLayout.position_step_mm`) from that origin; the
+     node's scale makes either metres.
 
 Per-triangle values are in the glTF's own triangle order (primitive 0's triangles first, in
 its index order, then primitive 1's, ...), so a viewer indexes them with the triangle it
@@ -89,20 +91,24 @@ def read_array(field: dict) -> np.ndarray:
 def mesh_entry(part, layout, record) -> dict:
     """The sidecar's entry for one full-resolution mesh: `part` as written, its
     `MeshLayout`, its `prep.report.records.MeshRecord`."""
-    from prep.gltf.codes import MM_TO_M
     from prep.mesh.edges import coincidence_eps, edge_segments
 
     positions = np.asarray(part.positions, dtype=np.float64)
 
-    def position_frame(p_mm: np.ndarray) -> np.ndarray:
-        # The very float32 values the POSITION accessors hold (prep.gltf.write._add_mesh).
-        return ((p_mm - layout.origin_mm) * MM_TO_M).astype("<f4")
+    # The frame the POSITION accessors are in (prep.gltf.write._add_mesh): float32 metres
+    # from the part origin, or the quantization grid's units.
+    position_frame = layout.position_frame
 
     written = layout.triangles
     if part.triangle_deviation is None:
         per_triangle = np.full(len(written), np.nan, dtype=np.float32)
     else:
-        per_triangle = np.asarray(part.triangle_deviation, dtype=np.float32)[written]
+        per_triangle = np.asarray(part.triangle_deviation, dtype=np.float64)[written]
+        if layout.position_step_mm is not None:
+            # Positions on a grid: each triangle as written, bounded as the report bounds
+            # the part (measured plus the most any vertex moved, prep.gltf.quantize).
+            per_triangle = per_triangle + layout.position_error_mm
+        per_triangle = per_triangle.astype(np.float32)
     w = worst_triangle(part)
     worst = None
     if w is not None:

@@ -342,6 +342,11 @@ class MeshRecord(Record):
         worst_deviation_at_mm: [x, y, z], the centroid of its worst measured triangle, mm,
             in the part's frame (before the glTF's Y-up turn and metres); null where no
             triangle was measured.
+        position_step_mm: the grid step of its quantized positions in the file, mm; null
+            where they are float32 (no quantization, or no deviation budget left).
+        position_error_mm: the largest distance writing moved a vertex, mm: the grid's
+            rounding where quantized (then included in max_deviation_mm, which bounds the
+            deviation of the file as written), float32's rounding otherwise (not included).
     """
 
     name: str
@@ -368,6 +373,15 @@ class MeshRecord(Record):
     instances: int = 1
     worst_deviation_at_mm: tuple[float, ...] | None = None
     faces_occt_geometry: int = 0
+    position_step_mm: float | None = None
+    position_error_mm: float = 0.0
+
+    def as_written(self, step_mm: float | None, error_mm: float) -> MeshRecord:
+        """This record once its mesh is written with positions on a grid of `step_mm` (None:
+        float32) that moved no vertex by more than `error_mm`."""
+        dev = self.max_deviation_mm + (error_mm if step_mm is not None else 0.0)
+        return dataclasses.replace(self, position_step_mm=step_mm, position_error_mm=error_mm,
+                                   max_deviation_mm=dev)
 
     @classmethod
     def of(cls, *, name: str, triangles: int, mesh, healing: HealingRecord, uv: UVRecord,
@@ -700,10 +714,18 @@ class FileReport(Record):
             materials=tuple(materials), seconds_by_stage=seconds_by_stage, meshes=tuple(meshes),
             seconds=seconds, partial=PartialRecord.of(partial))
 
-    def written(self, output: str, sizes: dict, seconds: float) -> FileReport:
+    def written(self, output: str, sizes: dict, seconds: float, layout: list = ()) -> FileReport:
         """This record once written to `output`: its byte counts (`prep.gltf.write`'s
-        dict) and the write's `seconds`, added to the stage times and the total."""
+        dict) and the write's `seconds`, added to the stage times and the total; `layout`
+        (the writer's `MeshLayout`s, `part` indexing `meshes`) gives each mesh's position
+        grid and the deviation it added."""
+        meshes = list(self.meshes)
+        for m in layout:
+            if 0 <= m.part < len(meshes):
+                meshes[m.part] = meshes[m.part].as_written(m.position_step_mm, m.position_error_mm)
+        worst = max((m.max_deviation_mm for m in meshes), default=self.max_deviation_mm)
         return dataclasses.replace(self, output=output, bytes=ByteCounts(**sizes),
+                                   meshes=tuple(meshes), max_deviation_mm=worst,
                                    seconds_by_stage=dataclasses.replace(self.seconds_by_stage, write=seconds),
                                    seconds=self.seconds + seconds)
 

@@ -232,7 +232,7 @@
   async function buildPart(key, info, blob) {
     const T = P.THREE;
     const gltf = await new Promise((resolve, reject) => {
-      new P.GLTFLoader().parse(base64Bytes(blob.glb).buffer, '', resolve,
+      new P.GLTFLoader().setMeshoptDecoder(P.MeshoptDecoder).parse(base64Bytes(blob.glb).buffer, '', resolve,
         (e) => reject(new Error(`${info.name}: ${e && e.message ? e.message : e}`)));
     });
     const parser = gltf.parser, json = parser.json;

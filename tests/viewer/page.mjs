@@ -6,11 +6,13 @@
 //      prep.test, `size` the square canvas edge in pixels.
 // Out: a plain-JSON object (see the driver's docstring): WebGL renderer string, image
 //      statistics of one frame, the loaded materials with the properties GLTFLoader set
-//      from the KHR extensions, which glTF mesh each three.js Mesh came from, and a PNG of
-//      the frame as a data URL.
+//      from the KHR extensions, which glTF mesh each three.js Mesh came from, the triangles
+//      and world-space box of the decoded geometry, and a PNG of the frame as a data URL.
+//      GLTFLoader gets three's MeshoptDecoder, so EXT_meshopt_compression files load too.
 
 import * as THREE from 'three';
 import { GLTFLoader } from 'three/addons/loaders/GLTFLoader.js';
+import { MeshoptDecoder } from 'three/addons/libs/meshopt_decoder.module.js';
 import { RoomEnvironment } from 'three/addons/environments/RoomEnvironment.js';
 
 // Magenta-ish clear colour: far from the greys, reds and blacks CAD parts come in, so a
@@ -118,6 +120,54 @@ function fitCamera(root, aspect) {
   return { camera, box, sphere };
 }
 
+// World-space box and triangle count of what the index buffers draw, read from the decoded
+// attributes (meshopt-decoded, dequantized by the normalized flag and the node transforms,
+// instance matrices included). Box3.setFromObject would use the geometries' bounding boxes,
+// which GLTFLoader builds from the accessors' min/max in the file, so it cannot see what
+// decoding produced.
+// Also per material name (the glTF material's; tools that rename nodes and meshes keep it),
+// so a part that went wrong shows even where a bigger part sets the whole box.
+function drawnGeometry(root) {
+  const box = new THREE.Box3();
+  const v = new THREE.Vector3();
+  let triangles = 0;
+  const byMaterial = {};
+  root.updateMatrixWorld(true);
+  root.traverse((o) => {
+    if (!o.isMesh || !o.geometry.attributes.position) return;
+    const pos = o.geometry.attributes.position, idx = o.geometry.index;
+    const n = idx ? idx.count : pos.count;
+    const worlds = [];
+    if (o.isInstancedMesh) {
+      for (let k = 0; k < o.count; k++) {
+        const m = new THREE.Matrix4();
+        o.getMatrixAt(k, m);
+        worlds.push(m.premultiply(o.matrixWorld));
+      }
+    } else {
+      worlds.push(o.matrixWorld);
+    }
+    triangles += Math.floor(n / 3) * worlds.length;
+    const key = (Array.isArray(o.material) ? o.material[0] : o.material)?.name ?? '';
+    const mat = byMaterial[key] ??= { triangles: 0, box: new THREE.Box3() };
+    mat.triangles += Math.floor(n / 3) * worlds.length;
+    const seen = new Uint8Array(pos.count);
+    for (let i = 0; i < n; i++) {
+      const j = idx ? idx.getX(i) : i;
+      if (seen[j]) continue;
+      seen[j] = 1;
+      for (const w of worlds) {
+        v.fromBufferAttribute(pos, j).applyMatrix4(w);
+        box.expandByPoint(v);
+        mat.box.expandByPoint(v);
+      }
+    }
+  });
+  const by_material = Object.fromEntries(Object.entries(byMaterial).map(([k, m]) => (
+    [k, { triangles: m.triangles, min: m.box.min.toArray(), max: m.box.max.toArray() }])));
+  return { triangles, min: box.min.toArray(), max: box.max.toArray(), by_material };
+}
+
 window.prepRender = async ({ url, size }) => {
   const canvas = document.createElement('canvas');
   canvas.width = size; canvas.height = size;
@@ -143,7 +193,9 @@ window.prepRender = async ({ url, size }) => {
     room.dispose?.();
     pmrem.dispose();
 
-    const gltf = await new GLTFLoader().loadAsync(url);
+    // The meshopt decoder reads EXT_meshopt_compression (prep's --compress meshopt,
+    // gltfpack -c); its WASM is inlined, so nothing beyond three's modules is fetched.
+    const gltf = await new GLTFLoader().setMeshoptDecoder(MeshoptDecoder).loadAsync(url);
     scene.add(gltf.scene);
     const { camera, box, sphere } = fitCamera(gltf.scene, 1);
     const sun = new THREE.DirectionalLight(0xffffff, 1.5);
@@ -223,6 +275,7 @@ window.prepRender = async ({ url, size }) => {
       image: stats,
       render_info: info,
       bounds: { min: box.min.toArray(), max: box.max.toArray(), radius: sphere.radius },
+      drawn: drawnGeometry(gltf.scene),
       extensions_used: json.extensionsUsed ?? [],
       materials: [...materials.values()],
       geometries: geoms,

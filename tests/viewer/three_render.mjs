@@ -16,14 +16,19 @@
 //      clearcoatRoughness, anisotropy, anisotropyRotation, ior, transmission, metalness,
 //      roughness, normalMap, clearcoatNormalMap, ...}], "geometries": [{id, users, objects,
 //      materials, attributes, ...}], "meshes": [{index, name, nodes, node_count,
-//      geometries}], "objects": [...], "png": path|null, "console": [{type, text}],
+//      geometries}], "objects": [...], "bounds": {min, max, radius} (from the accessors'
+//      min/max, m), "drawn": {triangles, min, max, by_material: {name: {triangles, min,
+//      max}}} (counted and measured on the decoded vertex and index data, world space, m),
+//      "png": path|null, "console": [{type, text}],
 //      "page_errors": [...], "failed_requests": [...], "seconds"}; pixel values are 0..255.
 //      On failure {"ok": false, "error": "...", plus whatever was collected}.
 //      Exit 0 on success, 1 when loading or rendering failed, 2 for a bad setup (no
 //      chromium, no three, bad arguments), 3 on timeout.
 //
 // No web server: every request to http://prep.test/ is answered by page.route from files
-// on disk (Chromium refuses ES-module imports from file:// pages).
+// on disk (Chromium refuses ES-module imports from file:// pages). The page's GLTFLoader has
+// three's MeshoptDecoder (/three/examples/jsm/libs/meshopt_decoder.module.js, its WASM
+// inlined), so EXT_meshopt_compression files (prep --compress meshopt, gltfpack -c) load.
 
 import { readFileSync, existsSync, writeFileSync, statSync } from 'node:fs';
 import path from 'node:path';
