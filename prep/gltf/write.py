@@ -49,12 +49,16 @@ Layout of the file:
   * per primitive: POSITION and NORMAL of just the vertices it uses, TEXCOORD_0 and TANGENT
     only where the part carries them and the primitive's material uses them
     (`Preset.needs`), indices uint16 when they fit, else uint32; each in its own 4-byte
-    aligned buffer view of the one buffer (elements padded to 4 bytes, glTF's rule).
+    aligned buffer view of the one buffer (elements padded to 4 bytes, glTF's rule). With
+    `scene.deviation_attribute`, also _DEVIATION (float32 SCALAR, mm: per vertex the largest
+    `Part.triangle_deviation` of the primitive's triangles there, -1 where none was
+    measured); the levels leave it out.
   * quantization (`scene.quantize`, KHR_mesh_quantization, required where used): a part's
     positions on the integer grid (normalized SHORT or BYTE) that its deviation budget allows, the
     budget being `extras["prep"]` tolerance_mm minus max_deviation_mm (`prep.gltf.quantize`);
     every node placing the mesh (levels and instances too) carries the grid step times
-    32767 (127) as its scale. Where no integer type fits, float32, on a power-of-two grid when compressing.
+    32767 (127) as its scale. Where no integer type fits, float32, on a power-of-two
+    grid when compressing.
     The mesh extras' max_deviation_mm then includes what the grid moved the vertices
     (`position_quantization_mm`). Normals and tangents as normalized BYTE, texture
     coordinates as normalized UNSIGNED_SHORT (SHORT where some are negative) over the
@@ -63,9 +67,8 @@ Layout of the file:
   * compression (`scene.compress` "meshopt", EXT_meshopt_compression): vertex and index
     views coded by meshoptimizer (`_compress`); their plain data in a fallback buffer that
     holds none (the extension then required), or, with `scene.compress_fallback`, in the
-    file too. With `scene.deviation_attribute`, also
-    _DEVIATION (float32 SCALAR, mm: per vertex the largest `Part.triangle_deviation` of the
-    primitive's triangles there, -1 where none was measured); the levels leave it out.
+    file too. Levels of detail share the full mesh's vertices: their own compacted rows
+    would cost more than the wider indices they save (bench/lod_sharing.py: 3 to 4x).
   * vertex order for the GPU (meshoptimizer, through almeshopt): each primitive's triangles
     in vertex-cache order (`optimize_vertex_cache`; about 0.66-0.72 vertex-cache misses per
     triangle, 16-entry FIFO, on the samples' smooth parts, from 1.1-1.9 in the mesher's
@@ -76,7 +79,9 @@ Layout of the file:
   * materials: the core pbrMetallicRoughness fallback always; KHR_materials_clearcoat,
     _anisotropy, _ior, _transmission and KHR_texture_transform where a preset uses them;
     PREP_materials_shading (prep/schema/) for prep's renderer. All in extensionsUsed, none
-    in extensionsRequired (only EXT_mesh_gpu_instancing is required). Textures are PNG in buffer views, each image written once.
+    in extensionsRequired (only EXT_mesh_gpu_instancing, KHR_mesh_quantization and, without
+    fallback data, EXT_meshopt_compression are required). Textures are PNG in buffer views,
+    each image written once.
   * `asset.extras` = `scene.extras` updated by the `extras` argument (provenance and
     settings belong to the asset, not to a scene a viewer may rename); omitted when empty.
 
