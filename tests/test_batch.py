@@ -65,6 +65,9 @@ def world_bbox_m(doc: dict) -> tuple[np.ndarray, np.ndarray]:
         for prim in doc["meshes"][node["mesh"]]["primitives"]:
             acc = doc["accessors"][prim["attributes"]["POSITION"]]
             a, b = acc["min"], acc["max"]
+            if acc.get("normalized"):  # quantized: min / max are the stored integers
+                top = {5120: 127, 5122: 32767}[acc["componentType"]]
+                a, b = [v / top for v in a], [v / top for v in b]
             corners = np.array([[x, y, z] for x in (a[0], b[0]) for y in (a[1], b[1])
                                 for z in (a[2], b[2])])
             w = corners @ world[:3, :3].T + world[:3, 3]

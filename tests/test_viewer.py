@@ -313,7 +313,7 @@ def test_wheels_rim_one_geometry_four_nodes(wheels):
 # --------------------------------------------------------------------------- (3) delivery options
 
 # sample_cad/rim.step at the batch tests' coarse tolerance (0.5 mm): enough deviation budget
-# is left that prep writes integer (SHORT) positions with a node scale, besides BYTE normals
+# is left that prep writes normalized SHORT positions under a node scale, besides BYTE normals
 # and tangents, so three.js has to dequantize all of them; its brushed-aluminium anisotropy
 # follows the tangents, which makes the picture sensitive to how they were decoded.
 # (body_panel.step was tried first: smooth and gently lit, it rendered nearly the same with
