@@ -189,7 +189,11 @@ def test_broken_document_one_line_with_json_path(tmp_path, where, value, message
     doc = triangle_doc()
     read_gltf(_write(tmp_path / "ok.gltf", doc))  # the unbroken document reads
     _set(doc, where, value)
-    path = _write(tmp_path / "x.gltf", doc)
+    _fails_in_one_line(_write(tmp_path / "x.gltf", doc), message)
+
+
+def _fails_in_one_line(path: Path, message: str) -> None:
+    """Reading `path` raises a one-line PrepError "PATH: message...". """
     with pytest.raises(PrepError) as e:
         read_gltf(path)
     text = str(e.value)
@@ -625,12 +629,7 @@ def test_broken_meshopt_one_line_with_json_path(tmp_path, where, value, message)
             obj = obj[int(k)] if isinstance(obj, list) else obj[k]
         value = obj["byteLength"] - int(value.split()[1])
     read_gltf(_fallback_triangle(tmp_path))  # the unbroken file reads
-    path = _fallback_triangle(tmp_path, where, value)
-    with pytest.raises(PrepError) as e:
-        read_gltf(path)
-    text = str(e.value)
-    assert "\n" not in text
-    assert text.startswith(f"{path}: {message}"), text
+    _fails_in_one_line(_fallback_triangle(tmp_path, where, value), message)
 
 
 def test_meshopt_stream_of_another_codec_version(tmp_path):
