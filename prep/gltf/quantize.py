@@ -91,9 +91,8 @@ def position_grid(p_mm: np.ndarray, origin: np.ndarray, budget_mm: float, *, coa
     bytes are then the same and the deviation added the least.
     """
     p_mm = np.asarray(p_mm, dtype=np.float64)
-    exact = float_positions(p_mm, origin)
     if not len(p_mm) or not math.isfinite(budget_mm) or budget_mm <= 0:
-        return exact
+        return float_positions(p_mm, origin)
     reach = float(np.abs(p_mm - origin).max())
     # A grid step s moves a vertex by at most sqrt(3) / 2 * s (half a step on each axis).
     allowed = 2.0 * budget_mm / math.sqrt(3.0)
@@ -125,7 +124,7 @@ def position_grid(p_mm: np.ndarray, origin: np.ndarray, budget_mm: float, *, coa
             if moved <= budget_mm:
                 return Grid(codes.FLOAT, step_m / MM_TO_M, values, moved,
                             exponent_words=exponent_words(q, int(math.log2(step_m))))
-    return exact
+    return float_positions(p_mm, origin)  # only where no grid fits: it costs a pass of its own
 
 
 def exponent_words(q: np.ndarray, exponent: int) -> np.ndarray:
@@ -182,12 +181,12 @@ def texcoord_range(uv_max_abs: float) -> float:
     return 2.0 ** math.ceil(math.log2(uv_max_abs))
 
 
-def texcoords(uv: np.ndarray, uv_range: float) -> tuple[int, np.ndarray]:
-    """(component, values) of (n, 2) texture coordinates over `texcoord_range`'s R:
-    UNSIGNED_SHORT normalized where none is negative (core glTF, 16 bits over [0, 1]), else
-    SHORT normalized (KHR_mesh_quantization, 15 bits and a sign). 1 / 65535 of R is at most
-    a 65536th of the file's largest coordinate."""
+def texcoords(uv: np.ndarray, uv_range: float) -> np.ndarray:
+    """(n, 2) texture coordinates over `texcoord_range`'s R, to be written normalized: uint16
+    (UNSIGNED_SHORT, core glTF, 16 bits over [0, 1]) where none is negative, else int16
+    (SHORT, KHR_mesh_quantization, 15 bits and a sign); the writer takes the component type
+    from the dtype. 1 / 65535 of R is at most a 65536th of the file's largest coordinate."""
     u = np.asarray(uv, dtype=np.float64) / uv_range
     if (u >= 0).all():
-        return codes.UNSIGNED_SHORT, np.clip(np.rint(u * 65535.0), 0, 65535).astype("<u2")
-    return codes.SHORT, np.clip(np.rint(u * 32767.0), -32767, 32767).astype("<i2")
+        return np.clip(np.rint(u * 65535.0), 0, 65535).astype("<u2")
+    return np.clip(np.rint(u * 32767.0), -32767, 32767).astype("<i2")

@@ -806,7 +806,7 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     lo, hi = used_all.min(axis=0), used_all.max(axis=0)
     # Rounded so that the origin, hence the float32 data, doesn't wobble with the last bits.
     origin = np.round((lo + hi) / 2) + 0.0
-    grid = _position_grid(b, positions, in_use, origin, extras)
+    grid = _position_grid(b, used_all, origin, extras)
     if grid.step_mm is not None and extras and isinstance(extras.get("prep"), dict):
         # The deviation of the file as written (see prep.gltf.quantize for why a sum bounds it).
         prep_extras = dict(extras["prep"])
@@ -872,8 +872,8 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
             if not np.isfinite(uv).all():
                 raise PrepError(f"part {part.name!r} has non-finite texture coordinates")
             if b.quantize:
-                _, quv = quantize.texcoords(uv, b.uv_range)
-                attributes["TEXCOORD_0"] = b.add_accessor(quv, codes.ARRAY_BUFFER, "TEXCOORD_0", normalized=True)
+                attributes["TEXCOORD_0"] = b.add_accessor(quantize.texcoords(uv, b.uv_range), codes.ARRAY_BUFFER,
+                                                          "TEXCOORD_0", normalized=True)
             else:
                 attributes["TEXCOORD_0"] = b.add_accessor(uv.astype("<f4"), codes.ARRAY_BUFFER, "TEXCOORD_0")
         if part.tangent is not None and (want is None or want.tangent):
@@ -932,12 +932,11 @@ def _add_mesh(b: _Builder, part: Part, materials: tuple = (), extras: dict | Non
     return len(b.meshes) - 1 - len(lod_meshes), origin, lod_meshes, written, grid
 
 
-def _position_grid(b: _Builder, positions: np.ndarray, in_use: np.ndarray, origin: np.ndarray,
+def _position_grid(b: _Builder, used: np.ndarray, origin: np.ndarray,
                    extras: dict | None) -> "quantize.Grid":
-    """How the part's used vertices (`in_use`, part order) are written: on the integer grid
-    that its deviation budget (`extras["prep"]`: tolerance_mm - max_deviation_mm) allows
-    where `b.quantize`, else float32 metres."""
-    used = positions[in_use]
+    """How the part's used vertices (`used` (n, 3) mm, part order) are written: on the
+    integer grid that its deviation budget (`extras["prep"]`: tolerance_mm -
+    max_deviation_mm) allows where `b.quantize`, else float32 metres."""
     prep_extras = (extras or {}).get("prep") if isinstance(extras, dict) else None
     budget = 0.0
     if b.quantize and isinstance(prep_extras, dict):

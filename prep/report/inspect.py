@@ -19,8 +19,8 @@ Out: OUT/<stem>.inspect.json (`sidecar_path`), UTF-8 JSON, written atomically; i
 Units: deviations in mm; positions (worst_m, the edge segments) in each mesh's POSITION frame,
      as the accessors hold them, before any node transform or the Y-up turn: glTF metres
      relative to the part's origin (`MeshLayout.origin_mm`), or, where the positions are
-     quantized, units of the grid step (`MeshLayout.position_step_mm`) from that origin; the
-     node's scale makes either metres.
+     quantized integers, their normalized values from that origin (grid step x 32767 or
+     x 127 each, `MeshLayout.position_unit_m`); the node's scale makes either metres.
 
 Per-triangle values are in the glTF's own triangle order (primitive 0's triangles first, in
 its index order, then primitive 1's, ...), so a viewer indexes them with the triangle it
@@ -96,7 +96,7 @@ def mesh_entry(part, layout, record) -> dict:
     positions = np.asarray(part.positions, dtype=np.float64)
 
     # The frame the POSITION accessors are in (prep.gltf.write._add_mesh): float32 metres
-    # from the part origin, or the quantization grid's units.
+    # from the part origin, or the normalized integers' values.
     position_frame = layout.position_frame
 
     written = layout.triangles
