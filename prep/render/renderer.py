@@ -420,8 +420,7 @@ class Renderer:
         minimal shader)."""
         ctx, mgl = self.ctx, self.moderngl
         w, h = self.size
-        vp = camera.view_projection(w / h).T.astype(np.float32).tobytes()  # column-major
-        n, lvec, lrad = lightmod.pack(list(lights))
+        lights = list(lights)
         self.scene_fbo.use()
         ctx.viewport = (0, 0, w, h)
         self.scene_fbo.depth_mask = True
@@ -436,7 +435,7 @@ class Renderer:
             return [(0, len(b.indices))] if batched else list(b.parts)
 
         if depth_prepass:
-            self._write("depth", "u_view_proj", vp)
+            self._bind_view("depth", camera)
             _color_mask(self.scene_fbo, False)
             for b, _, vaos, _ in gpu.batches:
                 for first, count in ranges(b):
@@ -446,18 +445,32 @@ class Renderer:
         for b, mat, vaos, textures in gpu.batches:
             key = shader or mat.model
             assert key in ("diffuse", mat.model), "shader override: diffuse only"
-            self._write(key, "u_view_proj", vp)
-            self._write(key, "u_light_vec", lvec)
+            self._bind_view(key, camera)
+            self._bind_lights(key, lights)
             if key != "diffuse":  # the benchmark's one-line shader reads the first light's direction only
-                self._set(key, "u_eye", tuple(float(x) for x in camera.eye))
-                self._set(key, "u_num_lights", n)
-                self._write(key, "u_light_radiance", lrad)
                 self._bind_material(key, mat, textures)
                 if mat.model == "paint" and mat.base_lut is None and b.colors is not None:
                     self._set(key, "u_base_mode", 2)  # no LUT: COLOR_0 beats the constant
             for first, count in ranges(b):
                 vaos[key].render(mgl.TRIANGLES, vertices=count, first=first)
         self.scene_fbo.depth_mask = True
+
+    def _bind_view(self, key: str, camera: Camera) -> None:
+        """The camera's uniforms for program `key`: view-projection and eye position. Every
+        pass that draws scene geometry from the camera binds through here."""
+        w, h = self.size
+        self._write(key, "u_view_proj", camera.view_projection(w / h).T.astype(np.float32).tobytes())
+        if key not in ("depth", "diffuse"):
+            self._set(key, "u_eye", tuple(float(x) for x in camera.eye))
+
+    def _bind_lights(self, key: str, lights: list) -> None:
+        """The lights' uniforms for program `key` (the diffuse shader reads the first light's
+        direction only)."""
+        n, lvec, lrad = lightmod.pack(lights)
+        self._write(key, "u_light_vec", lvec)
+        if key != "diffuse":
+            self._set(key, "u_num_lights", n)
+            self._write(key, "u_light_radiance", lrad)
 
     def finish_frame(self, exposure: float = 1.0, background=(0.18, 0.18, 0.2, 1.0)) -> None:
         """Resolve and tone map into the RGBA8 output target."""

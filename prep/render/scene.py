@@ -15,7 +15,9 @@ Arrays in a Batch:
     positions (n, 3) float32 m, normals (n, 3) float32 unit, tangents (n, 4) float32 or None
     (glTF TANGENT: xyz, w = handedness), uvs (n, 2) float32 or None, colors (n, 4) float32
     linear or None, indices (m,) uint32 triangle list, parts: ((first_index, count), ...)
-    one range per primitive instance (for the benchmark's one-draw-per-part mode).
+    one range per primitive instance (for the benchmark's one-draw-per-part mode),
+    part_bounds (len(parts), 2, 3) float64 m: each range's world box (min, max) of the
+    vertices it uses (frustum culling, sorting of transparent parts).
 """
 
 from __future__ import annotations
@@ -97,6 +99,7 @@ class Batch:
     uvs: np.ndarray | None = None
     colors: np.ndarray | None = None
     parts: tuple = ()
+    part_bounds: np.ndarray | None = None
 
     @property
     def n_triangles(self) -> int:
@@ -131,6 +134,7 @@ class _Collect:
     col: list = field(default_factory=list)
     idx: list = field(default_factory=list)
     parts: list = field(default_factory=list)
+    bounds: list = field(default_factory=list)
     n_vertices: int = 0
     n_indices: int = 0
 
@@ -185,8 +189,9 @@ def build_scene(materials, items, source: str = "") -> RenderScene:
         g.n_vertices += n
         g.n_indices += len(idx)
         used = pos[np.unique(idx)] if len(idx) else pos
-        lo = np.minimum(lo, used.min(axis=0))
-        hi = np.maximum(hi, used.max(axis=0))
+        g.bounds.append((used.min(axis=0), used.max(axis=0)))
+        lo = np.minimum(lo, g.bounds[-1][0])
+        hi = np.maximum(hi, g.bounds[-1][1])
 
     def cat(chunks, sizes, width, fill):
         if all(c is None for c in chunks):
@@ -200,7 +205,7 @@ def build_scene(materials, items, source: str = "") -> RenderScene:
         batches.append(Batch(material=mat, positions=np.concatenate(g.pos), normals=np.concatenate(g.nrm),
                              indices=np.concatenate(g.idx), tangents=cat(g.tan, sizes, 4, 0.0),
                              uvs=cat(g.uv, sizes, 2, 0.0), colors=cat(g.col, sizes, 4, 1.0),
-                             parts=tuple(g.parts)))
+                             parts=tuple(g.parts), part_bounds=np.array(g.bounds, dtype=np.float64).reshape(-1, 2, 3)))
     if not batches:
         lo = hi = np.zeros(3)
     return RenderScene(materials=tuple(materials), batches=tuple(batches), bounds_min=lo,
