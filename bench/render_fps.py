@@ -17,6 +17,11 @@ reference point: 198,637 paint triangles at 6.6 fps at 1280x1024 (Quadro FX 2000
 
 Part count: a grid of n small spheres (about 200 triangles each) in two materials (NDF and
 paint), drawn batched (one draw call per material) and unbatched (one per part).
+
+Stereo (--stereo-files, prep GLBs): the headset's frame, two eyes of 1832x1920 side by side
+with 4x MSAA, camera fitted to the file, eyes 64 mm apart, in one pass (instanced stereo) and
+in two (one viewport per eye), with frustum culling and LOD selection on (and culling off for
+comparison); the goal is 90 fps.
 """
 
 from __future__ import annotations
@@ -77,15 +82,15 @@ def materials() -> list[Material]:
 
 
 def time_frames(r: Renderer, gpu, cam, lights, *, shader=None, batched=True, prepass=True,
-                min_frames: int, max_seconds: float) -> tuple[float, int]:
+                min_frames: int, max_seconds: float, **draw) -> tuple[float, int]:
     """(fps, frames): warm up 2 frames, then render until max_seconds or min_frames."""
     for _ in range(2):
-        r.draw(gpu, cam, lights, shader=shader, batched=batched, depth_prepass=prepass)
+        r.draw(gpu, cam, lights, shader=shader, batched=batched, depth_prepass=prepass, **draw)
         r.finish_frame()
     r.ctx.finish()
     n, t0 = 0, time.perf_counter()
     while True:
-        r.draw(gpu, cam, lights, shader=shader, batched=batched, depth_prepass=prepass)
+        r.draw(gpu, cam, lights, shader=shader, batched=batched, depth_prepass=prepass, **draw)
         r.finish_frame()
         n += 1
         if n % 4 == 0 or n >= min_frames:
@@ -100,6 +105,8 @@ def main(argv=None) -> int:
     ap.add_argument("--triangles", default="200000,1000000,10000000")
     ap.add_argument("--sizes", default="1280x1024,1920x1080")
     ap.add_argument("--parts", default="1000,10000")
+    ap.add_argument("--stereo-files", default="", help="comma-separated GLBs for the headset rows")
+    ap.add_argument("--eye", default="1832x1920", help="one eye's size for the stereo rows")
     ap.add_argument("--seconds", type=float, default=1.0, help="timed seconds per configuration")
     ap.add_argument("--min-frames", type=int, default=30)
     ap.add_argument("--out", default=str(Path(__file__).parent / "results" / "render_fps.json"))
@@ -171,12 +178,41 @@ def main(argv=None) -> int:
             print(f"{n_parts:>6} parts {'batched' if batched else 'per part':9s} ({2 * draws} draws incl. pre-pass)"
                   f" {w}x{h}: {fps:9.2f} fps", flush=True)
         gpu.release()
+    run["stereo_rows"] = stereo_rows(r, [f for f in args.stereo_files.split(",") if f],
+                                     tuple(int(v) for v in args.eye.split("x")), args)
     r.release()
     old["runs"][info["GL_RENDERER"] or "unknown"] = run
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(old, indent=1) + "\n")
     print_table(old)
     return 0
+
+
+def stereo_rows(r: Renderer, files: list[str], eye: tuple[int, int], args) -> list[dict]:
+    """The headset rows: each file at two eyes of `eye` pixels, 4x MSAA."""
+    from prep.render.scene import load_gltf
+
+    rows = []
+    w, h = eye
+    for f in files:
+        scene = load_gltf(f)
+        r.resize((2 * w, h))
+        mono = cammod.fit(scene.bounds_min, scene.bounds_max, up=np.array([0.0, 1.0, 0.0]), aspect=w / h)
+        pair = cammod.stereo(mono, 0.064)
+        radius = float(np.linalg.norm(scene.bounds_max - scene.bounds_min)) / 2.0
+        lights = studio_rig(mono.eye, mono.target, mono.up, radius)
+        gpu = r.upload(scene)
+        for label, kw in (("one pass", {}), ("two passes", {"stereo_passes": 2}),
+                          ("one pass, no culling", {"cull": False})):
+            fps, frames = time_frames(r, gpu, pair, lights, min_frames=args.min_frames, max_seconds=args.seconds, **kw)
+            row = {"file": Path(f).name, "mode": label, "triangles": scene.n_triangles, "parts": scene.n_parts,
+                   "materials": len(scene.batches), "size": f"2x{w}x{h}", "samples": r.samples,
+                   "fps": round(fps, 2), "ms": round(1000 / fps, 3), "frames": frames}
+            rows.append(row)
+            print(f"stereo {row['file']:28s} {label:22s} {row['triangles']:>9,} tris 2x{w}x{h}: "
+                  f"{fps:9.2f} fps {1000 / fps:8.3f} ms", flush=True)
+        gpu.release()
+    return rows
 
 
 def print_table(results: dict) -> None:
@@ -211,6 +247,10 @@ def print_table(results: dict) -> None:
             cells.append(f"{hit[0]['fps']:10.1f} fps {hit[0]['draw_calls']:>6d} dc" if hit else f"{'-':>24s}")
         label = f"{k[0]} parts, {'batched' if k[1] else 'per part'}"
         print(f"{label:20s} {'':>11s} {k[2]:>10s} " + " ".join(f"{c:>24s}" for c in cells))
+    for run in runs.values():
+        for row in run.get("stereo_rows", []):
+            print(f"stereo {row['file']:28s} {row['mode']:22s} {row['size']:>14s} {row['fps']:10.1f} fps "
+                  f"{row['ms']:7.2f} ms  ({run['device']['GL_RENDERER'].split('(')[0].strip()[:24]})")
     print(f"\nstudy: {STUDY_TRIANGLES:,} paint triangles at {STUDY_FPS} fps, 1280x1024; "
           f"goal on an H100: >= {50 * STUDY_FPS:.0f} fps")
 

@@ -551,7 +551,8 @@ def test_key_changes_with_what_is_written():
     # writes the same bytes: each set away from its default leaves the key alone.
     changed = {"jobs": 8, "part_timeout_s": 5, "executor": "dask", "scheduler": "tcp://h:1",
                "memory_limit_mb": 2000, "cache": False, "validate_gltf": True, "preview_images": True,
-               "preview_width": 32, "preview_height": 32, "report_html": False}
+               "preview_width": 32, "preview_height": 32, "preview_stereo": True, "stereo_ipd_mm": 70.0,
+               "stereo_convergence_mm": 3000.0, "report_html": False}
     assert set(changed) == {s.key for s in table.TABLE if s.run_only}
     assert base.key() == opt(**changed).key()
     variants = [opt(chord_tolerance_mm=0.1000001), opt(angle_deg=21), opt(chord_tolerance_rel=0.1),

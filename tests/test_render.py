@@ -508,20 +508,29 @@ def test_cube_faces_and_reflection_direction(ctx):
 
 def test_every_uniform_written_is_declared_and_every_used_one_written(ctx):
     """Strict mode on every program (the three materials, with and without a paint LUT and
-    with COLOR_0, the depth pre-pass, the benchmark's diffuse override, the tone map, debug
-    geometry or MSAA): the renderer never writes a uniform a program does not declare (it
-    would raise), and writes every uniform each linked program kept."""
+    with COLOR_0, the depth pre-pass, the key light's shadow pass (the first light casts),
+    the benchmark's diffuse override, the tone map, debug geometry or MSAA): the renderer
+    never writes a uniform a program does not declare (it would raise), and writes every
+    uniform each linked program kept."""
     import moderngl
 
     colors = sphere(8, 16)
     colors["colors"] = np.tile([0.2, 0.5, 0.7, 1.0], (len(colors["positions"]), 1))
     mats = [ndf_material(), paint_material(), paint_material(base_lut=None), Material(model="pbr", clearcoat=0.5)]
+    mats.append(Material(model="cloth", normal_map=np.tile(np.float32([0.5, 0.5, 1.0]), (4, 4, 1)),
+                         sheen_color=(0.5, 0.5, 0.5)))  # cloth.frag (tests/test_render_cloth.py)
+    from test_render_library import library_materials  # chrome, glass (thin, volume), lamp
+
+    mats += library_materials()
     scene = build_scene(mats, [dict(sphere(8, 16), material=0), dict(sphere(8, 16), material=1),
-                               dict(colors, material=2), dict(sphere(8, 16), material=3)])
+                               dict(colors, material=2), dict(sphere(8, 16), material=3),
+                               dict(sphere(8, 16), material=4)]
+                        + [dict(sphere(8, 16), material=k) for k in range(5, len(mats))])
     for samples, debug in ((0, True), (4, False)):
         r = Renderer((16, 16), samples=samples, ctx=ctx, debug_geometry=debug, strict=True)
         gpu = r.upload(scene)
-        r.render(gpu, look((0, -4, 1)), LIGHTS)
+        r.render(gpu, look((0, -4, 1)), [Light("directional", LIGHTS[0].vector, LIGHTS[0].radiance, shadows=True)]
+                 + LIGHTS[1:])
         r.draw(gpu, look((0, -4, 1)), LIGHTS, shader="diffuse")
         r.finish_frame()
         for key, prog in r.programs.items():

@@ -76,7 +76,8 @@ from prep.config.checks import Invalid, Shape, choice, count, describe, did_you_
 from prep.config.settings import Override, Settings
 from prep.config.table import TOLERANCES
 from prep.errors import ConfigError
-from prep.materials.presets import DEFAULT_PRESET, MODELS, PRESET_FIELDS, PRESETS, Preset, Rule, derive, parse_color
+from prep.materials.presets import (CLOTH_PATTERNS, DEFAULT_PRESET, MODELS, PRESET_FIELDS, PRESETS, Preset, Rule, derive,
+                                    parse_color)
 
 # The sections a file writes as mappings (materials: is read by _materials). There is no
 # `output:` section: in a job file `output:` is the output directory, so the output keys,
@@ -406,7 +407,7 @@ def _globs(doc: _Doc, node: Node, keypath: str) -> list[str]:
 # Preset fields by kind, for checking YAML presets (ranges where a value outside makes
 # no physical sense).
 _UNIT_FIELDS = ("metallic", "roughness", "transmission", "clearcoat", "clearcoat_roughness",
-                "flake_coverage", "ambient", "diffuse")
+                "flake_coverage", "ambient", "diffuse", "sheen_roughness")
 
 
 def _preset_value(doc: _Doc, node: Node, path: str, name: str, base_dir: str) -> object:
@@ -415,6 +416,12 @@ def _preset_value(doc: _Doc, node: Node, path: str, name: str, base_dir: str) ->
         v = doc.scalar(node, path)
         try:
             return choice(v, MODELS, "material model")
+        except Invalid as err:
+            doc.fail(node, path, str(err))
+    if name == "cloth_pattern":
+        v = doc.scalar(node, path)
+        try:
+            return choice(v, CLOTH_PATTERNS, "cloth pattern")
         except Invalid as err:
             doc.fail(node, path, str(err))
     if kind.startswith("tuple[float"):  # a colour: "#rrggbb" (sRGB) or [r, g, b] (linear)
@@ -464,7 +471,7 @@ def _preset_value(doc: _Doc, node: Node, path: str, name: str, base_dir: str) ->
             return number(v, 0, 1)
         if name == "ndf_angle_deg":
             return number(v, -360, 360, low_open=False)
-        if name in ("environment_scale", "specular"):
+        if name in ("environment_scale", "specular", "emissive_strength"):
             return number(v, 0, math.inf, low_open=False, high_open=True)
         return number(v, 0, math.inf, high_open=True)
     except Invalid as err:

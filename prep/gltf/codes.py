@@ -53,7 +53,9 @@ GLB_MAX_BYTES = 2**32 - 1  # the header stores the length as uint32
 # EXT_mesh_gpu_instancing, KHR_mesh_quantization, and EXT_meshopt_compression without fallback).
 KHR_MATERIALS_ANISOTROPY = "KHR_materials_anisotropy"
 KHR_MATERIALS_CLEARCOAT = "KHR_materials_clearcoat"
+KHR_MATERIALS_EMISSIVE_STRENGTH = "KHR_materials_emissive_strength"  # emissiveFactor's intensity above 1
 KHR_MATERIALS_IOR = "KHR_materials_ior"
+KHR_MATERIALS_SHEEN = "KHR_materials_sheen"
 KHR_MATERIALS_TRANSMISSION = "KHR_materials_transmission"
 KHR_TEXTURE_TRANSFORM = "KHR_texture_transform"
 MSFT_LOD = "MSFT_lod"
@@ -64,6 +66,8 @@ EXT_MESHOPT_COMPRESSION = "EXT_meshopt_compression"  # meshoptimizer's codecs pe
 MESHOPT_MODES = ("ATTRIBUTES", "TRIANGLES", "INDICES")
 MESHOPT_FILTERS = ("NONE", "OCTAHEDRAL", "QUATERNION", "EXPONENTIAL")
 PREP_MATERIALS_SHADING = "PREP_materials_shading"
+# Read by prep.render.scene (volume glass), not written.
+KHR_MATERIALS_VOLUME = "KHR_materials_volume"
 
 IOR_DEFAULT = 1.5  # KHR_materials_ior's value when the extension is absent
 
@@ -118,7 +122,14 @@ PAINT_KEYS = {
     "environmentScale": ShadingKey("number", 1.0),
 }
 
-SHADING_MODELS = {"ndf": NDF_KEYS, "paint": PAINT_KEYS}
+# The cloth model (leather, fabric) is glTF's own: core factors, normalTexture with
+# KHR_texture_transform's scale as its tiling, and KHR_materials_sheen; prep's renderer reads
+# it from there. Its block names the model and carries informational keys only.
+CLOTH_KEYS = {
+    "tileSize_mm": ShadingKey("number"),
+}
+
+SHADING_MODELS = {"ndf": NDF_KEYS, "paint": PAINT_KEYS, "cloth": CLOTH_KEYS}
 NORMAL_TEXTURE_SCALE_DEFAULT = 1.0  # normalTextureInfo.scale (glTF 2.0)
 
 

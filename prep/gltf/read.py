@@ -36,7 +36,8 @@ Checked, each failure a one-line `PrepError` "FILE: JSON.path: problem" (for exa
     a component type and type glTF allows for them, the integer types of
     KHR_mesh_quantization only where extensionsUsed lists it; all attributes of a primitive
     one count, POSITION only finite values, indices below the vertex count;
-  * materials: core factors, the clearcoat and anisotropy numbers, and the keys of
+  * materials: core factors (emission included), the clearcoat, anisotropy, transmission,
+    ior, volume and emissive-strength numbers, and the keys of
     `PREP_materials_shading` by the types `prep.gltf.codes` gives them;
   * the node tree has no cycles;
   * EXT_mesh_gpu_instancing: TRANSLATION and SCALE are VEC3 FLOAT, ROTATION VEC4 FLOAT (or
@@ -716,6 +717,32 @@ class _Checker:
         if normal:
             self.field(info, "scale", at, "number")
 
+    def texture_scale(self, info, where: str) -> None:
+        """A textureInfo's KHR_texture_transform scale (the tiling prep's renderer reads)."""
+        if not isinstance(info, dict):
+            return
+        block = self.field(self.field(info, "extensions", where, "object") or {},
+                           codes.KHR_TEXTURE_TRANSFORM, f"{where}.extensions", "object")
+        if block is not None:
+            self.field(block, "scale", f"{where}.extensions.{codes.KHR_TEXTURE_TRANSFORM}", "numbers", n=2)
+
+    def library_fields(self, m: dict, ext: dict, where: str) -> None:
+        """What prep's renderer reads for its chrome, glass and lamp shaders (prep.render.scene
+        `_library_material`): emissiveFactor, emissiveTexture and the numbers of
+        KHR_materials_transmission, _ior, _volume and _emissive_strength."""
+        self.field(m, "emissiveFactor", where, "numbers", n=3)
+        self.texture_info(m, "emissiveTexture", where)
+        at = f"{where}.extensions"
+        for name, keys in ((codes.KHR_MATERIALS_TRANSMISSION, ("transmissionFactor",)),
+                           (codes.KHR_MATERIALS_IOR, ("ior",)),
+                           (codes.KHR_MATERIALS_VOLUME, ("thicknessFactor", "attenuationDistance")),
+                           (codes.KHR_MATERIALS_EMISSIVE_STRENGTH, ("emissiveStrength",))):
+            block = self.field(ext, name, at, "object")
+            for key in keys if block is not None else ():
+                self.field(block, key, f"{at}.{name}", "number")
+            if block is not None and name == codes.KHR_MATERIALS_VOLUME:
+                self.field(block, "attenuationColor", f"{at}.{name}", "numbers", n=3)
+
     def material(self, i: int, m: dict) -> None:
         where = f"materials[{i}]"
         self.field(m, "name", where, "str")
@@ -727,13 +754,20 @@ class _Checker:
             self.field(pbr, "metallicFactor", at, "number")
             self.field(pbr, "roughnessFactor", at, "number")
             self.texture_info(pbr, "baseColorTexture", at)
+        self.texture_info(m, "normalTexture", where, normal=True)
+        self.texture_scale(m.get("normalTexture"), f"{where}.normalTexture")
         ext = self.field(m, "extensions", where, "object") or {}
         at = f"{where}.extensions"
+        sheen = self.field(ext, codes.KHR_MATERIALS_SHEEN, at, "object")
+        if sheen is not None:
+            self.field(sheen, "sheenColorFactor", f"{at}.{codes.KHR_MATERIALS_SHEEN}", "numbers", n=3)
+            self.field(sheen, "sheenRoughnessFactor", f"{at}.{codes.KHR_MATERIALS_SHEEN}", "number")
         for name, keys in ((codes.KHR_MATERIALS_ANISOTROPY, ("anisotropyStrength", "anisotropyRotation")),
                            (codes.KHR_MATERIALS_CLEARCOAT, ("clearcoatFactor", "clearcoatRoughnessFactor"))):
             block = self.field(ext, name, at, "object")
             for key in keys if block is not None else ():
                 self.field(block, key, f"{at}.{name}", "number")
+        self.library_fields(m, ext, where)
         prep = self.field(ext, codes.PREP_MATERIALS_SHADING, at, "object")
         if prep is None:
             return

@@ -77,7 +77,9 @@ Layout of the file:
     detail keeps the full primitive's vertices and numbering; its own triangles are put
     in vertex-cache order alone.
   * materials: the core pbrMetallicRoughness fallback always; KHR_materials_clearcoat,
-    _anisotropy, _ior, _transmission and KHR_texture_transform where a preset uses them;
+    _anisotropy, _ior, _transmission, _sheen, _emissive_strength (with emissiveFactor, `_emission`)
+    and KHR_texture_transform where a preset uses them
+    (the cloth presets' normalTexture: `_cloth`);
     PREP_materials_shading (prep/schema/) for prep's renderer. All in extensionsUsed, none
     in extensionsRequired (only EXT_mesh_gpu_instancing, KHR_mesh_quantization and, without
     fallback data, EXT_meshopt_compression are required). Textures are PNG in buffer views,
@@ -1095,6 +1097,8 @@ _TILED = (codes.LINEAR, codes.LINEAR_MIPMAP_LINEAR, codes.REPEAT, codes.REPEAT)
 _FLAKES = (codes.NEAREST, codes.LINEAR_MIPMAP_LINEAR, codes.REPEAT, codes.REPEAT)
 _FLAKE_TEXELS = 128
 _PEEL_TEXELS = 128
+# The cloth model's normal maps per pattern (texels per side): 8 pebbles or 8 threads a tile.
+_CLOTH_TEXELS = {"leather": 256, "weave": 128}
 _LUT_TEXELS = 64
 
 
@@ -1122,6 +1126,11 @@ def _png(b: _Builder, kind: str, *args) -> bytes:
                 png = fh.read()
         elif kind == "lut":
             png = textures.encode_png(textures.linear_to_srgb8(textures.paint_lut(args[0], _LUT_TEXELS)))
+        elif kind == "cloth":
+            pattern, = args
+            made = (textures.leather_grain_normals(_CLOTH_TEXELS[pattern]) if pattern == "leather"
+                    else textures.weave_normals(_CLOTH_TEXELS[pattern]))
+            png = textures.encode_png(textures.normals_to_rgb8(made))
         elif kind == "flakes":
             coverage, spread = args
             png = textures.encode_png(textures.normals_to_rgb8(
@@ -1209,6 +1218,8 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
             "orangePeelTiling": _num(peel_tiling),
             "environmentScale": _num(preset.environment_scale),
         }}
+    elif preset.model == "cloth":
+        _cloth(b, preset, rgba, material, pbr, ext)
     elif preset.clearcoat > 0:
         ext[codes.KHR_MATERIALS_CLEARCOAT] = {
             "clearcoatFactor": _num(preset.clearcoat),
@@ -1217,12 +1228,50 @@ def _material(b: _Builder, preset, rgba: tuple[float, float, float, float], name
         ext[codes.KHR_MATERIALS_TRANSMISSION] = {"transmissionFactor": _num(preset.transmission)}
     if preset.ior is not None and preset.ior != codes.IOR_DEFAULT:  # glTF's value without it
         ext[codes.KHR_MATERIALS_IOR] = {"ior": _num(preset.ior)}
+    _emission(preset, material, ext)
     if rgba[3] < 1:
         material["alphaMode"] = "BLEND"
     if ext:
         material["extensions"] = ext
         b.extensions.update(ext)
     return material
+
+
+def _cloth(b: _Builder, preset, rgba, material: dict, pbr: dict, ext: dict) -> None:
+    """Leather and fabric (model "cloth"): all glTF's own, a dielectric (metallicFactor 0)
+    with the generated grain / weave as normalTexture, tiled by KHR_texture_transform's scale
+    at the scene's texel density (one tile per `cloth_tile_mm` of surface: `mm_per_repeat`
+    mm per TEXCOORD_0 unit, times the quantized texcoords' range), KHR_materials_sheen where
+    the sheen colour is not black, and a PREP_materials_shading block that names the model
+    for prep's renderer (which reads the rest from the core and KHR data)."""
+    pbr["metallicFactor"] = 0.0
+    tiling = b.mm_per_repeat / preset.cloth_tile_mm
+    normal = b.texture(_png(b, "cloth", preset.cloth_pattern), _TILED)
+    material["normalTexture"] = {"index": normal, "texCoord": 0, "scale": _num(preset.cloth_normal_scale),
+                                 "extensions": {codes.KHR_TEXTURE_TRANSFORM: {"scale": [_num(tiling)] * 2}}}
+    b.extensions.add(codes.KHR_TEXTURE_TRANSFORM)
+    sheen = tuple(rgba[:3]) if preset.sheen_color is None else tuple(preset.sheen_color)
+    if max(sheen) > 0:
+        ext[codes.KHR_MATERIALS_SHEEN] = {"sheenColorFactor": _rgb(sheen),
+                                          "sheenRoughnessFactor": _num(preset.sheen_roughness)}
+    ext[codes.PREP_MATERIALS_SHADING] = {"model": "cloth", "cloth": {"tileSize_mm": _num(preset.cloth_tile_mm)}}
+
+
+def _emission(preset, material: dict, ext: dict) -> None:
+    """An emissive preset's emission (`Preset.emissive` times `emissive_strength`), as glTF
+    wants it: emissiveFactor in [0, 1] (the emitted colour scaled so that its largest channel
+    is at most 1) and the rest of the intensity as KHR_materials_emissive_strength's
+    emissiveStrength, written only where it is not 1. Nothing for a preset without emission."""
+    if preset.emissive is None:
+        return
+    total = np.clip(np.asarray(preset.emissive, dtype=np.float64), 0.0, None) * max(float(preset.emissive_strength), 0.0)
+    peak = float(total.max())
+    if not peak > 0.0:
+        return
+    strength = max(peak, 1.0)
+    material["emissiveFactor"] = _rgb(total / strength)
+    if strength != 1.0:
+        ext[codes.KHR_MATERIALS_EMISSIVE_STRENGTH] = {"emissiveStrength": _num(strength)}
 
 
 # --------------------------------------------------------------------------- files

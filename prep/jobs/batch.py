@@ -344,7 +344,9 @@ def _write_previews(parts: list[dict], out_dir: Path, settings) -> None:
     ctx = multiprocessing.get_context("spawn")
     errors = ctx.Queue()
     size = (settings.output.preview_width, settings.output.preview_height)
-    proc = ctx.Process(target=_render_previews, args=(todo, size, errors))
+    o = settings.output
+    stereo = {"stereo": o.preview_stereo, "ipd_mm": o.stereo_ipd_mm, "convergence_mm": o.stereo_convergence_mm}
+    proc = ctx.Process(target=_render_previews, args=(todo, size, errors, stereo))
     proc.start()
     proc.join(timeout=max(60.0, 10.0 * len(todo)))  # a minute, or 10 s a picture
     if proc.is_alive():
@@ -363,8 +365,9 @@ def _write_previews(parts: list[dict], out_dir: Path, settings) -> None:
             p["preview_error"] = failed.get(p["output"], "the renderer process died or timed out")
 
 
-def _render_previews(todo: list[tuple[str, str]], size: tuple[int, int], errors) -> None:
-    """In the preview process: render each (glTF, PNG) pair; report failures on `errors`."""
+def _render_previews(todo: list[tuple[str, str]], size: tuple[int, int], errors, stereo: dict) -> None:
+    """In the preview process: render each (glTF, PNG) pair (`stereo`: preview_file's stereo
+    keywords); report failures on `errors`."""
     try:
         from prep.render.api import preview_file
     except Exception as err:  # moderngl or EGL missing: say so for every picture
@@ -373,7 +376,7 @@ def _render_previews(todo: list[tuple[str, str]], size: tuple[int, int], errors)
         return
     for src, png in todo:
         try:
-            preview_file(src, png, size, up="y")
+            preview_file(src, png, size, up="y", **stereo)
         except Exception as err:
             errors.put((src, f"{type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''}"))
 

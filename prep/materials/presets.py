@@ -17,7 +17,13 @@ they cost bytes).
     tool path: the grooves run along u). It samples no texture by UV: no TEXCOORD_0.
   * metallic_paint (model "paint"): the flake and orange-peel normal maps need UVs and a
     tangent frame consistent with them (MikkTSpace from an xatlas atlas, glTF's convention).
-  * chrome, plastic, glass, rubber, plain (model "pbr"): factors only, no vertex data.
+  * chrome, plastic, glass, rubber, lamp, plain (model "pbr"): factors only, no vertex data
+    (prep's renderer shades chrome, glass and lamp with its shader library,
+    prep.render.library, chosen from these factors by prep.render.scene._library_model).
+  * leather, fabric (model "cloth"): a generated grain / weave normal map tiled over the
+    surface at the scene's texel density (`uv.mm_per_repeat` mm per TEXCOORD_0 unit, so
+    one tile is `cloth_tile_mm` mm on every part), hence TEXCOORD_0 and a tangent frame
+    consistent with it, as the paint's maps: xatlas atlas UVs and MikkTSpace tangents.
 """
 
 from __future__ import annotations
@@ -28,7 +34,10 @@ import math
 from dataclasses import dataclass
 
 TANGENT_SOURCES = ("atlas", "surface_u", "surface_v", "axis")
-MODELS = ("pbr", "ndf", "paint")
+MODELS = ("pbr", "ndf", "paint", "cloth")
+# The cloth model's generated normal maps (`prep.materials.textures`): "leather" a pebbled
+# grain (cellular noise), "weave" a plain weave of threads.
+CLOTH_PATTERNS = ("leather", "weave")
 DEFAULT_PRESET = "plain"
 
 
@@ -59,7 +68,8 @@ class Preset:
 
     Attributes:
         name: the preset's name (the glTF material is named "<name> <#rrggbb>").
-        model: "pbr" (factors only), "ndf" (brushed metal) or "paint" (metallic paint).
+        model: "pbr" (factors only), "ndf" (brushed metal), "paint" (metallic paint) or
+            "cloth" (leather and fabric: a normal map, a diffuse base and a sheen).
         color: linear RGB, or None to take the CAD colour (neutral grey where the CAD
             file gives none).
         metallic, roughness: core pbrMetallicRoughness factors, [0, 1].
@@ -80,6 +90,18 @@ class Preset:
         orange_peel_deg: RMS tilt of the clear coat's orange peel, degrees.
         orange_peel_mm: the orange-peel texture's tile size on the surface, mm.
         environment_scale: multiplies the environment's radiance in the coat reflection.
+        cloth_pattern: the cloth model's generated normal map, one of CLOTH_PATTERNS.
+        cloth_tile_mm: that map's tile size on the surface, mm (8 pebbles or 8 threads
+            per tile side).
+        cloth_normal_scale: the normal map's strength (normalTextureInfo.scale: its x and
+            y are multiplied by this).
+        sheen_color: KHR_materials_sheen's sheenColorFactor, linear RGB; (0, 0, 0) for no
+            sheen (the extension is not written), None for the material's colour.
+        sheen_roughness: KHR_materials_sheen's sheenRoughnessFactor, [0, 1].
+        emissive: emitted colour, linear RGB in [0, 1], or None for none (a lamp).
+        emissive_strength: multiplies `emissive`: the emitted radiance is emissive *
+            emissive_strength, in the renderer's light units (written as glTF's
+            emissiveFactor, clamped to [0, 1], times KHR_materials_emissive_strength).
     """
 
     name: str
@@ -110,15 +132,23 @@ class Preset:
     orange_peel_deg: float = 1.0
     orange_peel_mm: float = 25.0
     environment_scale: float = 1.0
+    cloth_pattern: str = "leather"
+    cloth_tile_mm: float = 16.0
+    cloth_normal_scale: float = 1.0
+    sheen_color: tuple[float, float, float] | None = (0.0, 0.0, 0.0)
+    sheen_roughness: float = 0.5
+    emissive: tuple[float, float, float] | None = None
+    emissive_strength: float = 1.0
 
     def __post_init__(self):
         assert self.model in MODELS, self.model
+        assert self.cloth_pattern in CLOTH_PATTERNS, self.cloth_pattern
 
     @property
     def needs(self) -> Needs:
         if self.model == "ndf":
             return Needs(tangent=True, tangent_source="surface_u")
-        if self.model == "paint":
+        if self.model in ("paint", "cloth"):
             return Needs(texcoord=True, tangent=True, tangent_source="atlas", uv_mode="atlas")
         return Needs()
 
@@ -134,6 +164,18 @@ PRESETS: dict[str, Preset] = {p.name: p for p in (
     Preset("plastic", roughness=0.4, ior=1.46),
     Preset("glass", color=(1.0, 1.0, 1.0), roughness=0.02, transmission=1.0, ior=1.52),
     Preset("rubber", color=(0.03, 0.03, 0.03), roughness=0.9, ior=1.52),
+    # Finished upholstery leather: a semi-gloss dielectric over a pebble grain of about
+    # 2 mm (16 mm tiles of 8 pebbles); no sheen (its fibres are sealed under the finish).
+    Preset("leather", model="cloth", roughness=0.45, cloth_pattern="leather", cloth_tile_mm=16.0,
+           cloth_normal_scale=1.0),
+    # Woven upholstery fabric: threads of 1 mm (8 mm tiles of 8 threads), a broad specular
+    # lobe, and a sheen in the fabric's own colour from the fibres standing off the weave.
+    Preset("fabric", model="cloth", roughness=0.85, cloth_pattern="weave", cloth_tile_mm=8.0,
+           cloth_normal_scale=1.0, sheen_color=None, sheen_roughness=0.5),
+    # An emissive lamp behind a clear lens: warm white (about 3000 K in linear sRGB), five
+    # times as bright as a white surface under a light of radiance 1.
+    Preset("lamp", color=(0.8, 0.8, 0.8), roughness=0.1, emissive=(1.0, 0.72, 0.42),
+           emissive_strength=5.0),
     Preset("plain"),
 )}
 

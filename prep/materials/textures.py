@@ -141,6 +141,105 @@ def orange_peel_normals(size: int = 128, amplitude_deg: float = 1.5, waves: int 
     return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
+def _slopes_to_normals(dhx: np.ndarray, dhy: np.ndarray, amplitude_deg: float) -> np.ndarray:
+    """Unit normals (x along T, y along B, z along N) of a height field with slopes
+    (dhx, dhy) (any common scale), the slopes rescaled so that the RMS tilt's tangent is
+    tan(amplitude_deg)."""
+    rms = math.sqrt(float((dhx ** 2 + dhy ** 2).mean())) or 1.0
+    slope = math.tan(math.radians(amplitude_deg)) / rms
+    n = np.stack([-dhx * slope, -dhy * slope, np.ones(dhx.shape)], axis=-1)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+def leather_grain_normals(size: int = 256, cells: int = 8, amplitude_deg: float = 14.0,
+                          groove: float = 0.12, seed: int = 2) -> np.ndarray:
+    """Tangent-space normals of a pebbled leather grain: cellular (Worley) noise.
+
+    One feature point per cell of a `cells` x `cells` grid, jittered at random inside its
+    cell; F1, F2 are a texel's distances (in cell widths) to the nearest and the second
+    nearest point, the distances taken across the tile's edges (a 5 x 5 neighbourhood of
+    cells, modulo the grid), so the map tiles seamlessly. e = F2 - F1 is 0 on the border
+    between two cells and grows towards a cell's point; the height is a rounded pebble
+    h = c (1 - exp(-e / groove)), c a random height per cell in [0.7, 1.3]: flat-topped
+    pebbles with steep-walled grooves between them, as on embossed upholstery leather.
+    The normals come from the exact gradient, grad e = unit(p - q2) - unit(p - q1) (h is
+    continuous across the borders, where e = 0).
+
+    Args:
+        size: texels per side.
+        cells: pebbles per tile side.
+        amplitude_deg: the RMS tilt of the normals, degrees.
+        groove: the grooves' width, in cell widths.
+        seed: the random generator's seed.
+
+    Returns:
+        (size, size, 3) float64 unit vectors (x along T, y along B, z along N), z > 0.
+    """
+    assert size >= 8 and cells >= 1 and groove > 0, (size, cells, groove)
+    rng = np.random.default_rng(seed)
+    jitter = rng.uniform(0.0, 1.0, (cells, cells, 2))  # (row, col) -> (x, y) in the cell
+    height = rng.uniform(0.7, 1.3, (cells, cells))
+    c = (np.arange(size) + 0.5) / size * cells      # texel centres in cell units
+    x, y = np.meshgrid(c, c)                          # x along a row (col), y down the rows
+    cx, cy = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    best = [np.full((size, size), np.inf), np.full((size, size), np.inf)]  # F1, F2
+    vec = [np.zeros((size, size, 2)), np.zeros((size, size, 2))]          # p - q1, p - q2
+    near = np.zeros((size, size), np.int64)                              # nearest cell id
+    for dy in range(-2, 3):
+        for dx in range(-2, 3):
+            gx, gy = cx + dx, cy + dy
+            jx, jy = np.mod(gx, cells), np.mod(gy, cells)
+            d = np.stack([x - (gx + jitter[jy, jx, 0]), y - (gy + jitter[jy, jx, 1])], axis=-1)
+            dist = np.linalg.norm(d, axis=-1)
+            first = dist < best[0]
+            second = ~first & (dist < best[1])
+            best[1] = np.where(first, best[0], np.where(second, dist, best[1]))
+            vec[1] = np.where(first[..., None], vec[0], np.where(second[..., None], d, vec[1]))
+            best[0] = np.where(first, dist, best[0])
+            vec[0] = np.where(first[..., None], d, vec[0])
+            near = np.where(first, jy * cells + jx, near)
+    e = best[1] - best[0]
+    grad_e = vec[1] / best[1][..., None] - vec[0] / np.maximum(best[0], 1e-12)[..., None]
+    dh = (height.reshape(-1)[near] * np.exp(-e / groove) / groove)[..., None] * grad_e
+    return _slopes_to_normals(dh[..., 0], dh[..., 1], amplitude_deg)
+
+
+def weave_normals(size: int = 128, threads: int = 8, amplitude_deg: float = 22.0,
+                  undulation: float = 0.5) -> np.ndarray:
+    """Tangent-space normals of a plain weave: warp threads along B, weft threads along T,
+    each passing over one thread of the other and under the next.
+
+    In thread units (u, v) = (x, y) * threads, the thread of column i = floor(u) and of
+    row j = floor(v), across-thread offsets fu = frac(u) - 1/2, fv = frac(v) - 1/2:
+        warp  h_w = cos(pi fu) + undulation * sin(pi (v - i))
+        weft  h_f = cos(pi fv) - undulation * sin(pi (u - j))
+    and the surface is the upper of the two, h = max(h_w, h_f): at a crossing (i + 1/2,
+    j + 1/2) the warp lies on top where i + j is even, the weft where it is odd. Both are
+    periodic over 2 threads, so `threads` must be even for the map to tile. The normals come
+    from the exact gradient of the thread on top (creases where the threads cross over).
+
+    Args:
+        size: texels per side (a multiple of `threads` puts texel rows on the threads alike).
+        threads: threads per tile side, even.
+        amplitude_deg: the RMS tilt of the normals, degrees.
+        undulation: the over-under wave's height relative to the thread's own crown.
+
+    Returns:
+        (size, size, 3) float64 unit vectors (x along T, y along B, z along N), z > 0.
+    """
+    assert size >= 8 and threads >= 2 and threads % 2 == 0, (size, threads)
+    c = (np.arange(size) + 0.5) / size * threads
+    u, v = np.meshgrid(c, c)
+    i, j = np.floor(u), np.floor(v)
+    fu, fv = u - i - 0.5, v - j - 0.5
+    hw = np.cos(math.pi * fu) + undulation * np.sin(math.pi * (v - i))
+    hf = np.cos(math.pi * fv) - undulation * np.sin(math.pi * (u - j))
+    warp = hw >= hf
+    dhx = np.where(warp, -math.pi * np.sin(math.pi * fu), -undulation * math.pi * np.cos(math.pi * (u - j)))
+    dhy = np.where(warp, undulation * math.pi * np.cos(math.pi * (v - i)), -math.pi * np.sin(math.pi * fv))
+    return _slopes_to_normals(dhx, dhy, amplitude_deg)
+
+
 def normals_to_rgb8(normals: np.ndarray) -> np.ndarray:
     """glTF normal-map encoding: (size, size, 3) unit vectors -> uint8, c = (n + 1) / 2."""
     return np.clip(np.rint((np.asarray(normals) + 1.0) * 127.5), 0, 255).astype(np.uint8)

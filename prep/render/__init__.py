@@ -10,12 +10,14 @@ Units: the file's metres; angles in degrees.
 Entry points:
     render_file(path, size=(w, h), ...) -> (h, w, 3|4) uint8
     render_scene(scene, size=(w, h), ...) -> (h, w, 3|4) uint8
+    render_stereo(scene, size=(w, h), ipd_mm=64, convergence_mm=None, ...) -> (left, right)
     preview_file(path, out_png, size=(w, h), turntable=0, env=None, ...) -> [written paths]
-Modules: scene (glTF loading), renderer (moderngl passes), camera, lights, environment,
+Modules: scene (glTF loading), renderer (moderngl passes), library (the chrome, glass and
+lamp shaders' materials and the transparent pass), camera, lights, environment,
 reference (numpy twin of the shaders), cli (`prep preview`, `prep view`), window.
 """
 
-__all__ = ["render_file", "render_scene", "preview_file", "turntable_paths"]
+__all__ = ["render_file", "render_scene", "render_stereo", "preview_file", "turntable_paths"]
 
 
 # Loaded on first use (PEP 562): `prep batch` registers `prep preview` and `prep view`

@@ -3,13 +3,18 @@
 In:  a glTF path or `RenderScene`; size (w, h) pixels; up axis "x" / "y" / "z" (prep's CAD
      output is Y-up, as glTF says); camera azimuth / elevation, degrees; an environment spec (None: the
      procedural studio; a path to one equirectangular image; six face paths or a directory
-     of px/nx/py/ny/pz/nz images); lights (None: the studio rig fitted to the scene).
-Out: (h, w, 3) uint8 sRGB (or (h, w, 4) with alpha=True); PNG files written atomically.
+     of px/nx/py/ny/pz/nz images); lights (None: the studio rig fitted to the scene); for
+     stereo, the interpupillary distance and the convergence distance (mm, as prep's
+     settings; None: the distance to the scene centre, which then sits on the screen plane).
+Out: (h, w, 3) uint8 sRGB (or (h, w, 4) with alpha=True), a (left, right) pair of them
+     (`render_stereo`), or a side-by-side (h, 2 w) picture of both eyes (`preview_file` with
+     stereo=True); PNG files written atomically.
 """
 
 from __future__ import annotations
 
 import io
+import math
 from pathlib import Path
 
 import numpy as np
@@ -34,7 +39,9 @@ def _up(up) -> np.ndarray:
 
 
 def _frames(scene: RenderScene, size, *, n_views: int, up, azimuth_deg, elevation_deg, env, lights,
-            samples, exposure, alpha, renderer=None):
+            samples, exposure, alpha, renderer=None, stereo_mm=None):
+    """Pictures of `scene`, one per turntable view: (h, w, 3|4) uint8, or (h, 2 w, 3|4) with
+    both eyes side by side where stereo_mm = (ipd_mm, convergence_mm or None)."""
     from prep.render.renderer import Renderer
 
     w, h = int(size[0]), int(size[1])
@@ -45,14 +52,18 @@ def _frames(scene: RenderScene, size, *, n_views: int, up, azimuth_deg, elevatio
     if lights is None:
         radius = float(np.linalg.norm(scene.bounds_max - scene.bounds_min)) / 2.0 or 1.0
         lights = studio_rig(cam.eye, cam.target, cam.up, radius)
-    r = renderer or Renderer((w, h), samples=samples)
+    target = (2 * w, h) if stereo_mm is not None else (w, h)
+    r = renderer or Renderer(target, samples=samples)
     try:
-        r.resize((w, h))
+        r.resize(target)
         r.set_environment(env if isinstance(env, np.ndarray) else envmod.load(env, up=upv))
         gpu = r.upload(scene)
         try:
             bg = DEFAULT_BACKGROUND if not alpha else (0.0, 0.0, 0.0, 0.0)
             for c in cams:
+                if stereo_mm is not None:
+                    ipd, conv = stereo_mm
+                    c = cammod.stereo(c, ipd / 1000.0, None if conv is None else conv / 1000.0)
                 img = r.render(gpu, c, lights, exposure=exposure, background=bg).image
                 yield img if alpha else img[..., :3].copy()
         finally:
@@ -68,6 +79,28 @@ def render_scene(scene: RenderScene, size=(800, 600), *, up="y", azimuth_deg: fl
     """One picture of `scene`, camera fitted to its bounds: (h, w, 3|4) uint8 sRGB."""
     return next(_frames(scene, size, n_views=1, up=up, azimuth_deg=azimuth_deg, elevation_deg=elevation_deg,
                         env=env, lights=lights, samples=samples, exposure=exposure, alpha=alpha))
+
+
+def render_stereo(scene: RenderScene, size=(800, 600), *, ipd_mm: float = 64.0, convergence_mm: float | None = None,
+                  up="y", azimuth_deg: float = 35.0, elevation_deg: float = 25.0, env=None, lights=None,
+                  samples: int = 4, exposure: float = 1.0, alpha: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Both eyes of `scene` (left, right), each (h, w, 3|4) uint8 sRGB for size (w, h): the
+    mono camera of `render_scene`, eyes ipd_mm apart with off-axis frusta converging at
+    convergence_mm (None: the scene centre), drawn in one pass (`Renderer.draw`)."""
+    _check_stereo(ipd_mm, convergence_mm)
+    img = next(_frames(scene, size, n_views=1, up=up, azimuth_deg=azimuth_deg, elevation_deg=elevation_deg,
+                       env=env, lights=lights, samples=samples, exposure=exposure, alpha=alpha,
+                       stereo_mm=(ipd_mm, convergence_mm)))
+    w = int(size[0])
+    return img[:, :w].copy(), img[:, w:].copy()
+
+
+def _check_stereo(ipd_mm, convergence_mm) -> None:
+    if not (isinstance(ipd_mm, (int, float)) and math.isfinite(ipd_mm) and ipd_mm >= 0):
+        raise PrepError(f"stereo: the interpupillary distance must be a number >= 0 mm, got {ipd_mm!r}")
+    if convergence_mm is not None and not (isinstance(convergence_mm, (int, float))
+                                           and math.isfinite(convergence_mm) and convergence_mm > 0):
+        raise PrepError(f"stereo: the convergence distance must be a number > 0 mm, got {convergence_mm!r}")
 
 
 def render_file(path, size=(800, 600), **kwargs) -> np.ndarray:
@@ -94,11 +127,16 @@ def encode_png_rgb(image: np.ndarray) -> bytes:
 
 def preview_file(path, out_png, size=(800, 600), *, turntable: int = 0, env=None, up="y",
                  samples: int = 4, exposure: float = 1.0, alpha: bool = False,
-                 azimuth_deg: float = 35.0, elevation_deg: float = 25.0) -> list[Path]:
+                 azimuth_deg: float = 35.0, elevation_deg: float = 25.0, stereo: bool = False,
+                 ipd_mm: float = 64.0, convergence_mm: float | None = None) -> list[Path]:
     """Render `path` to PNG(s): one view, or a turntable of `turntable` views 360/n degrees
-    apart (NAME_000.png ...). Each file is written atomically. Returns the paths written.
+    apart (NAME_000.png ...); with stereo=True each picture holds both eyes side by side
+    (left eye left, (h, 2 w) for size (w, h); see `render_stereo`). Each file is written
+    atomically. Returns the paths written.
     A PrepError that names no file (the renderer's: a size the GPU cannot render) is
     raised again naming `path`."""
+    if stereo:
+        _check_stereo(ipd_mm, convergence_mm)
     scene = load_gltf(path)
     n = max(int(turntable), 1)
     targets = turntable_paths(out_png, n)
@@ -106,7 +144,8 @@ def preview_file(path, out_png, size=(800, 600), *, turntable: int = 0, env=None
         if not target.parent.is_dir():
             raise PrepError(f"directory {str(target.parent)!r} does not exist", path=str(target))
     frames = _frames(scene, size, n_views=n, up=up, azimuth_deg=azimuth_deg, elevation_deg=elevation_deg,
-                     env=env, lights=None, samples=samples, exposure=exposure, alpha=alpha)
+                     env=env, lights=None, samples=samples, exposure=exposure, alpha=alpha,
+                     stereo_mm=(ipd_mm, convergence_mm) if stereo else None)
     try:
         for target, img in zip(targets, frames):
             write_atomically(target, [encode_png_rgb(img)], what="preview image")

@@ -1,8 +1,11 @@
-"""Cameras: a perspective camera fitted to the scene's bounds, and turntable orbits.
+"""Cameras: a perspective camera fitted to the scene's bounds, turntable orbits, stereo
+pairs with off-axis frusta, and the frustum planes that culling tests boxes against.
 
-In:  world bounds (m), an up axis (unit (3,)), the image aspect (w / h), angles in degrees.
+In:  world bounds (m), an up axis (unit (3,)), the image aspect (w / h), angles in degrees,
+     the interpupillary distance and the convergence distance (m).
 Out: `Camera` with eye, target, up and the 4x4 view / projection matrices (float64, column
-     vectors, OpenGL clip conventions: z in [-1, 1]).
+     vectors, OpenGL clip conventions: z in [-1, 1]); `Stereo` (left, right) cameras;
+     `frustum_planes` (6, 4) and `boxes_in_frustum` (k,) bool.
 Units: metres, degrees.
 """
 
@@ -24,6 +27,10 @@ class Camera:
     fov_y_deg: float = 30.0
     near: float = 0.01    # m
     far: float = 100.0    # m
+    # Off-axis (asymmetric) frustum: the window is shifted sideways by this many view-space
+    # units per unit of depth (a stereo eye's frustum, so that both eyes' windows meet on
+    # the convergence plane). 0: the usual symmetric frustum.
+    shift_x: float = 0.0
 
     def view(self) -> np.ndarray:
         f = self.target - self.eye
@@ -41,7 +48,8 @@ class Camera:
     def projection(self, aspect: float) -> np.ndarray:
         t = 1.0 / math.tan(math.radians(self.fov_y_deg) / 2.0)
         n, f = self.near, self.far
-        return np.array([[t / aspect, 0, 0, 0], [0, t, 0, 0],
+        # x_ndc = (t / aspect) (x / -z - shift_x): the third column carries the shift.
+        return np.array([[t / aspect, 0, (t / aspect) * self.shift_x, 0], [0, t, 0, 0],
                          [0, 0, (f + n) / (n - f), 2 * f * n / (n - f)], [0, 0, -1, 0]])
 
     def view_projection(self, aspect: float) -> np.ndarray:
@@ -92,3 +100,62 @@ def turntable(camera: Camera, n: int) -> list[Camera]:
         out.append(Camera(eye=camera.target + r, target=camera.target, up=camera.up,
                           fov_y_deg=camera.fov_y_deg, near=camera.near, far=camera.far))
     return out
+
+
+@dataclass(frozen=True, eq=False)
+class Stereo:
+    """Two eyes of one viewer: each a Camera with its own off-axis frustum. The renderer
+    draws them side by side (left eye in the left half) into one double-wide target."""
+
+    left: Camera
+    right: Camera
+
+    @property
+    def eyes(self) -> tuple[Camera, Camera]:
+        return self.left, self.right
+
+
+def stereo(camera: Camera, ipd_m: float = 0.064, convergence_m: float | None = None) -> Stereo:
+    """The stereo pair of a mono `camera`: eyes ipd_m apart along the camera's right vector,
+    view axes parallel (no toe-in, which would tilt the two image planes against each other
+    and give vertical parallax), each frustum shifted so that both windows coincide on the
+    plane convergence_m in front of the camera (default: the distance to its target): points
+    there have zero parallax, nearer ones cross, farther ones diverge.
+
+    An eye offset o along the right vector sees a point of the convergence plane c straight
+    ahead of the mono camera at view x = -o, z = -c; shift_x = -o / c puts it at x_ndc = 0 in
+    both eyes."""
+    if not (np.isfinite(ipd_m) and ipd_m >= 0.0):
+        raise ValueError(f"interpupillary distance must be >= 0 m, got {ipd_m!r}")
+    fwd = camera.target - camera.eye
+    c = float(np.linalg.norm(fwd)) if convergence_m is None else float(convergence_m)
+    if not (np.isfinite(c) and c > 0.0):
+        raise ValueError(f"convergence distance must be > 0 m, got {convergence_m!r}")
+    right = camera.view()[0, :3]
+    eyes = []
+    for o in (-0.5 * ipd_m, 0.5 * ipd_m):
+        d = right * o
+        eyes.append(Camera(eye=camera.eye + d, target=camera.target + d, up=camera.up, fov_y_deg=camera.fov_y_deg,
+                           near=camera.near, far=camera.far, shift_x=camera.shift_x - o / c))
+    return Stereo(*eyes)
+
+
+def frustum_planes(view_projection: np.ndarray) -> np.ndarray:
+    """(6, 4) planes (a, b, c, d), a x + b y + c z + d >= 0 inside, of the clip volume of the
+    4x4 `view_projection` (column vectors): the rows' sums and differences (Gribb and
+    Hartmann 2001), normalised so that d is a distance in world units."""
+    m = np.asarray(view_projection, dtype=np.float64)
+    planes = np.array([m[3] + m[0], m[3] - m[0], m[3] + m[1], m[3] - m[1], m[3] + m[2], m[3] - m[2]])
+    return planes / np.maximum(np.linalg.norm(planes[:, :3], axis=1, keepdims=True), 1e-300)
+
+
+def boxes_in_frustum(planes: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(k,) bool: which boxes (lo, hi (k, 3), world) are not wholly outside any plane of
+    `planes` (6, 4). Conservative: a box near a frustum corner may pass although outside
+    (the usual price of testing planes one by one); never a visible box culled."""
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
+    # For each plane the box corner farthest along its normal (the "positive vertex").
+    pv = np.where(planes[None, :, :3] >= 0.0, hi[:, None, :], lo[:, None, :])
+    dist = np.einsum("kpj,pj->kp", pv, planes[:, :3]) + planes[None, :, 3]
+    return np.all(dist >= 0.0, axis=1)

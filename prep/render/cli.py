@@ -39,6 +39,19 @@ def _turns(text: str) -> int:
     return n
 
 
+def _millimetres(low: float, open_low: bool):
+    """An argparse type: a finite number of mm, > low (open_low) or >= low."""
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a number of mm, got {text!r}") from None
+        if not (v == v and abs(v) != float("inf") and (v > low if open_low else v >= low)):
+            raise argparse.ArgumentTypeError(f"must be {'>' if open_low else '>='} {low:g} mm, got {text!r}")
+        return v
+    return parse
+
+
 def register(subparsers) -> None:
     """Add `preview` and `view` to prep's subparsers; each sets `func` to its handler, which
     takes the parsed args and returns an exit code."""
@@ -52,6 +65,12 @@ def register(subparsers) -> None:
     p.add_argument("--samples", type=int, default=4, choices=(0, 2, 4, 8), help="MSAA samples (default 4)")
     p.add_argument("--exposure", type=float, default=1.0, help="linear exposure before the tone map")
     p.add_argument("--alpha", action="store_true", help="transparent background (RGBA PNG)")
+    p.add_argument("--stereo", action="store_true",
+                   help="both eyes side by side in one picture of twice the width (off-axis frusta)")
+    p.add_argument("--ipd", type=_millimetres(0.0, False), default=64.0, metavar="MM",
+                   help="stereo: interpupillary distance, mm (default 64)")
+    p.add_argument("--convergence", type=_millimetres(0.0, True), default=None, metavar="MM",
+                   help="stereo: distance of the zero-parallax plane, mm (default: the scene centre's)")
     p.set_defaults(func=run_preview)
 
     v = subparsers.add_parser("view", help="show a glTF file in an interactive window (needs glfw and a display)")
@@ -75,7 +94,8 @@ def run_preview(args) -> int:
 
     try:
         written = preview_file(args.file, args.output, args.size, turntable=args.turntable, env=args.env,
-                               up=args.up, samples=args.samples, exposure=args.exposure, alpha=args.alpha)
+                               up=args.up, samples=args.samples, exposure=args.exposure, alpha=args.alpha,
+                               stereo=args.stereo, ipd_mm=args.ipd, convergence_mm=args.convergence)
     except PrepError as err:
         print(f"prep: error: {err}", file=sys.stderr)
         return EXIT_USAGE

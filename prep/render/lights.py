@@ -25,16 +25,21 @@ class Light:
         vector: (3,) directional: the direction towards the light (need not be unit);
             point: the position, m, world.
         radiance: (3,) linear RGB; L_i for a directional light, intensity I for a point light.
+        shadows: this light casts shadows (the renderer's one shadow map, prep/render/
+            shadow.glsl). Directional lights only, and at most one per frame
+            (`shadow_caster`); studio_rig's key light casts.
     """
 
     kind: str
     vector: tuple[float, float, float]
     radiance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    shadows: bool = False
 
     def __post_init__(self):
         assert self.kind in ("directional", "point"), self.kind
         if self.kind == "directional":
             assert np.linalg.norm(self.vector) > 0, "a directional light needs a direction"
+        assert not (self.shadows and self.kind != "directional"), "only directional lights cast shadows"
 
     def direction_to_light(self) -> np.ndarray:
         v = np.asarray(self.vector, dtype=np.float64)
@@ -62,9 +67,19 @@ def pack(lights: list[Light]) -> tuple[int, np.ndarray, np.ndarray]:
     return len(lights), vec, rad
 
 
+def shadow_caster(lights: list[Light]) -> int:
+    """The index of the light that casts shadows, -1 for none. ValueError for more than
+    one: the renderer keeps one shadow map."""
+    casting = [i for i, light in enumerate(lights) if light.shadows]
+    if len(casting) > 1:
+        raise ValueError(f"one shadow-casting light at most, got {len(casting)} (lights {casting})")
+    return casting[0] if casting else -1
+
+
 def studio_rig(eye: np.ndarray, target: np.ndarray, up: np.ndarray, radius_m: float) -> list[Light]:
     """A key, fill and rim light placed relative to the first camera view, fixed in the world
-    thereafter (a turntable then shows the part turning under them).
+    thereafter (a turntable then shows the part turning under them). The key light casts
+    shadows (`Light.shadows`).
 
     eye, target, up: (3,) m / unit; radius_m: the scene's bounding radius (the point light,
     a low kicker, sits at 2 radii so its inverse-square falloff is mild across the part).
@@ -80,7 +95,7 @@ def studio_rig(eye: np.ndarray, target: np.ndarray, up: np.ndarray, radius_m: fl
     kicker = target + 2.0 * radius_m * (-0.3 * u - 0.6 * r - 0.7 * f)
     d = 2.0 * radius_m
     return [
-        Light("directional", tuple(key), (2.2, 2.1, 2.0)),
+        Light("directional", tuple(key), (2.2, 2.1, 2.0), shadows=True),
         Light("directional", tuple(fill), (0.5, 0.55, 0.6)),
         Light("directional", tuple(rim), (0.9, 0.9, 1.0)),
         Light("point", tuple(kicker), tuple(0.4 * d * d * np.ones(3))),

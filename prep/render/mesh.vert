@@ -5,6 +5,14 @@
 //      Attributes a mesh lacks read OpenGL's default (0, 0, 0, 1): a zero tangent, which
 //      surface.glsl replaces by its fallback frame.
 // Out: the same, interpolated, and gl_Position.
+//
+// PREP_STEREO (defined by the renderer for its stereo programs): instanced stereo. Every draw
+// call has two instances, one per eye (gl_InstanceID 0 left, 1 right), into one double-wide
+// target: each eye's clip position is squeezed into its half of the clip volume,
+// x' = x / 2 -+ w / 2, and gl_ClipDistance[0] cuts what the eye's own frustum would have
+// cut at its inner edge (x <= w for the left eye, x >= -w for the right one), so each half
+// holds exactly that eye's picture. One pass over the geometry for both eyes (GL 3.3 core:
+// no viewport arrays needed).
 
 in vec3 in_position;
 in vec3 in_normal;
@@ -12,7 +20,13 @@ in vec4 in_tangent;
 in vec2 in_uv;
 in vec4 in_color;
 
+#ifdef PREP_STEREO
+uniform mat4 u_view_projs[2];                // left, right eye
+flat out int v_view;                         // the eye, for surface.glsl's u_eye
+out float gl_ClipDistance[1];
+#else
 uniform mat4 u_view_proj;
+#endif
 
 out vec3 v_position;
 out vec3 v_normal;
@@ -30,5 +44,13 @@ void main() {
     v_tangent = in_tangent;
     v_uv = in_uv;
     v_color = in_color;
+#ifdef PREP_STEREO
+    v_view = gl_InstanceID;
+    vec4 c = u_view_projs[gl_InstanceID] * vec4(in_position, 1.0);
+    float side = gl_InstanceID == 0 ? -1.0 : 1.0;
+    gl_ClipDistance[0] = c.w + side * c.x;
+    gl_Position = vec4(0.5 * c.x + side * 0.5 * c.w, c.yzw);
+#else
     gl_Position = u_view_proj * vec4(in_position, 1.0);
+#endif
 }

@@ -8,13 +8,27 @@ Out: linear radiance (n, 3) float64; `tonemap` turns it into display values in [
 Units: radiance in the lights' units; lengths in metres.
 
 The functions carry the names and the order of brdf.glsl / surface.glsl / ndf.frag /
-paint.frag so the two read side by side; every clamp is the same constant. Texture look-ups
-are bilinear at texel centres, as OpenGL's GL_LINEAR (clamp-to-edge for the look-up tables,
-repeat for the normal maps); the environment map is not sampled here (callers pass the
-environment radiance along each reflection vector, e.g. a constant environment).
+paint.frag (and, in a section of its own, cloth.frag) so the two read side by side; every
+clamp is the same constant. Texture look-ups are bilinear at texel centres, as OpenGL's
+GL_LINEAR (clamp-to-edge for the look-up tables, repeat for the normal maps); the
+environment map is not sampled here (callers pass the environment radiance along each
+reflection vector, e.g. a constant environment).
+
+Shadows: the renderer multiplies the shadow-casting light's L_i by its visibility from the
+shadow map (shadow.glsl, in lightloop.glsl's loop, after the N.L > 0 test). Here the visibility
+is an input (`visibility=`, one entry per light, see `light_visibility`): the shading with a
+given visibility is the reference; tests compute the visibility itself from the geometry.
+
+The shader library (chrome, glass, lamp) follows at the end, in sections named after
+library.glsl / chrome.frag / glass.frag / lamp.frag, same names and order as the GLSL. The
+glass shader's two blend sources and the blend itself (`glass_blend`) are here too, and the
+tone map's composite over the background (`tonemap_over_background`) that glass over the empty
+background goes through.
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 
@@ -166,6 +180,14 @@ def light_at(light, P):
     return d / np.sqrt(d2s)[:, None], rad[None, :] / d2s[:, None], ok
 
 
+def light_visibility(visibility, k: int, n: int) -> np.ndarray:
+    """(n, 1) the visibility of light k for n pixels: `visibility` None (every light
+    unoccluded: 1) or a sequence with one entry per light, each a scalar or an (n,) array in
+    [0, 1] (None: 1); it multiplies the light's L_i, as lightloop.glsl does."""
+    v = 1.0 if visibility is None or visibility[k] is None else visibility[k]
+    return np.broadcast_to(np.asarray(v, dtype=np.float64), (n,))[:, None]
+
+
 def perturb_normal(N, T, B, nmap, uv, scale):
     n = sample_bilinear(nmap, uv, wrap="repeat") * 2.0 - 1.0
     n[:, :2] *= scale
@@ -174,12 +196,14 @@ def perturb_normal(N, T, B, nmap, uv, scale):
 
 # --- ndf.frag ------------------------------------------------------------------------------
 
-def shade_ndf(material, lights, P, N, T, B, V):
-    """Linear radiance (n, 3) of the NDF shader; `material.ndf` the (h, w) texel array."""
+def shade_ndf(material, lights, P, N, T, B, V, visibility=None):
+    """Linear radiance (n, 3) of the NDF shader; `material.ndf` the (h, w) texel array;
+    visibility: per light, see `light_visibility`."""
     NoV = np.maximum(_dot(N, V), MIN_NOV)
     Lo = np.tile(np.asarray(material.ambient, dtype=np.float64), (len(P), 1))
-    for light in lights:
+    for k, light in enumerate(lights):
         L, Li, ok = light_at(light, P)
+        Li = Li * light_visibility(visibility, k, len(P))
         NoL = _dot(N, L)
         lit = ok & (NoL > 0.0)
         Lo += np.where(lit[:, None], np.asarray(material.diffuse) / PI * Li * NoL[:, None], 0.0)
@@ -196,8 +220,9 @@ def shade_ndf(material, lights, P, N, T, B, V):
 
 # --- paint.frag ----------------------------------------------------------------------------
 
-def shade_paint(material, lights, P, N, T, B, V, uv, eye, env_radiance, vertex_color=None):
-    """Linear radiance (n, 3) of the paint shader.
+def shade_paint(material, lights, P, N, T, B, V, uv, eye, env_radiance, vertex_color=None, visibility=None):
+    """Linear radiance (n, 3) of the paint shader; visibility: per light, see
+    `light_visibility`.
 
     env_radiance: callable mapping reflection directions (n, 3) to radiance (n, 3) (the
     renderer's cube map, before environmentScale)."""
@@ -208,8 +233,9 @@ def shade_paint(material, lights, P, N, T, B, V, uv, eye, env_radiance, vertex_c
     fade = flakeFade(d, m.flake_fade_start, m.flake_fade_end)
     F = F_schlick(m.clearcoat_f0, _dot(Nc, V))
     total = np.zeros_like(P)
-    for light in lights:
+    for k, light in enumerate(lights):
         L, Li, ok = light_at(light, P)
+        Li = Li * light_visibility(visibility, k, len(P))
         NoL = _dot(N, L)
         h = L + V
         lit = ok & (NoL > 0.0) & (_dot(h, h) >= 1e-12)
@@ -244,3 +270,293 @@ def srgb_encode(c):
 def tonemap(radiance, exposure=1.0):
     """Linear radiance (..., 3) -> display-encoded values in [0, 1], as tonemap.frag."""
     return srgb_encode(aces_fit(np.maximum(radiance, 0.0) * exposure))
+
+
+# --- cloth.frag ----------------------------------------------------------------------------
+
+CLOTH_F0 = 0.04          # Schlick f0 of the cloth's dielectric base (ior 1.5)
+MIN_ROUGHNESS = 0.03     # as pbr.frag: alpha -> 0 makes D_GGX a delta
+MIN_SHEEN_ALPHA = 1e-3   # the Charlie exponent 1/a stays <= 1000
+SHEEN_LUT_SIZE = 32      # the sheen albedo table's texels per side
+
+
+def D_GGX(NoH, a):
+    """GGX / Trowbridge-Reitz (Walter et al. 2007): a^2 / (pi ((N.H)^2 (a^2 - 1) + 1)^2)."""
+    a2 = a * a
+    d = NoH * NoH * (a2 - 1.0) + 1.0
+    return a2 / (PI * d * d)
+
+
+def V_SmithGGXCorrelated(NoV, NoL, a):
+    """Height-correlated Smith visibility (Heitz 2014), as pbr.frag's V_smithGGX."""
+    a2 = a * a
+    gv = NoL * np.sqrt(NoV * NoV * (1.0 - a2) + a2)
+    gl = NoV * np.sqrt(NoL * NoL * (1.0 - a2) + a2)
+    return 0.5 / np.maximum(gv + gl, 1e-8)
+
+
+def D_charlie(NoH, a):
+    """Charlie sheen (Estevez & Kulla 2017): (2 + 1/a) sin(theta_h)^(1/a) / (2 pi), with
+    sin^2 = 1 - (N.H)^2 clamped to [MIN_POW_BASE, 1] and raised to 1 / (2a)."""
+    sin2 = np.clip(1.0 - NoH * NoH, MIN_POW_BASE, 1.0)
+    return (2.0 + 1.0 / a) * np.power(sin2, 0.5 / a) / (2.0 * PI)
+
+
+def V_neubelt(NoV, NoL):
+    """Neubelt & Pettineo 2013: 1 / (4 (N.L + N.V - (N.L)(N.V))); N.L > 0, N.V >= MIN_NOV."""
+    return 1.0 / (4.0 * (NoL + NoV - NoL * NoV))
+
+
+def sheenAlpha(roughness):
+    """The Charlie lobe's a = sheenRoughness^2 (roughness clamped to [0, 1]), >= MIN_SHEEN_ALPHA."""
+    r = min(max(float(roughness), 0.0), 1.0)
+    return max(r * r, MIN_SHEEN_ALPHA)
+
+
+@functools.lru_cache(maxsize=4)
+def sheen_albedo_table(size: int = SHEEN_LUT_SIZE, n_theta: int = 128, n_phi: int = 64) -> np.ndarray:
+    """(size, size) float32: the sheen lobe's directional albedo
+        E(mu, r) = integral over the hemisphere of D_charlie(N.H; a(r)) V_neubelt(mu, N.L) (N.L) dw_L
+    for a unit sheen colour, mu = N.V; column j holds mu = (j + 0.5) / size, row i the sheen
+    roughness r = (i + 0.5) / size (texel centres: the renderer samples it bilinearly,
+    clamp to edge, at (N.V, r)). KHR_materials_sheen's albedo scaling of the base layer is
+    1 - max(sheenColor) E. Midpoint rule in cos(theta_L) (n_theta steps: dw = dcos dphi) and
+    in phi over [0, pi] (n_phi steps, doubled: the lobe is symmetric about the plane of N, V).
+    Read-only, computed once per size."""
+    mu = (np.arange(size) + 0.5) / size
+    cl = (np.arange(n_theta) + 0.5) / n_theta
+    ph = (np.arange(n_phi) + 0.5) / n_phi * PI
+    sv, sl = np.sqrt(1.0 - mu * mu), np.sqrt(1.0 - cl * cl)
+    # L.V and N.H for every (mu, cos theta_L, phi): H = (L + V) / |L + V|, |L + V|^2 = 2 + 2 L.V.
+    LoV = sv[:, None, None] * sl[None, :, None] * np.cos(ph)[None, None, :] + mu[:, None, None] * cl[None, :, None]
+    NoH = (mu[:, None, None] + cl[None, :, None]) / np.sqrt(np.maximum(2.0 + 2.0 * LoV, 1e-300))
+    vis_cos = V_neubelt(mu[:, None, None], cl[None, :, None]) * cl[None, :, None]
+    weight = (1.0 / n_theta) * (PI / n_phi) * 2.0
+    table = np.empty((size, size))
+    for i in range(size):
+        a = sheenAlpha((i + 0.5) / size)
+        table[i] = (D_charlie(NoH, a) * vis_cos).sum(axis=(1, 2)) * weight
+    out = table.astype(np.float32)
+    out.flags.writeable = False
+    return out
+
+
+def sheenAlbedo(lut, NoX, roughness):
+    """E(N.X, sheenRoughness) from the table, bilinear, clamp to edge (textureLod 0)."""
+    st = np.stack([np.asarray(NoX, dtype=np.float64), np.full(len(NoX), float(roughness))], axis=1)
+    return sample_bilinear(lut, st, wrap="clamp")
+
+
+def shade_cloth(material, lights, P, N, T, B, V, uv, env_radiance, visibility=None):
+    """Linear radiance (n, 3) of the cloth shader (leather, fabric).
+
+    env_radiance: callable mapping directions (n, 3) to radiance (n, 3); the shader reads the
+    cube's lowest mip along N (its diffuse and sheen terms) and the mip of the roughness along
+    R, which for a constant environment (the tests') are all that constant. visibility: per
+    light, see `light_visibility`."""
+    m = material
+    if m.normal_map is not None:
+        N = perturb_normal(N, T, B, m.normal_map, uv * np.asarray(m.normal_tiling, dtype=np.float64)[None, :],
+                           m.normal_scale)
+    base = np.asarray(m.base_color_factor, dtype=np.float64)[:3]
+    rough = min(max(float(m.roughness), MIN_ROUGHNESS), 1.0)
+    a = rough * rough
+    a_s = sheenAlpha(m.sheen_roughness)
+    sheen = np.asarray(m.sheen_color, dtype=np.float64)
+    sheen_max = float(sheen.max())
+    lut = sheen_albedo_table()
+    NoV = np.maximum(_dot(N, V), MIN_NOV)
+    Ev = sheenAlbedo(lut, NoV, m.sheen_roughness)
+    Lo = np.zeros_like(P)
+    for k, light in enumerate(lights):
+        L, Li, ok = light_at(light, P)
+        if visibility is not None:
+            Li = Li * light_visibility(visibility, k, len(P))
+        NoL = _dot(N, L)
+        lit = ok & (NoL > 0.0)
+        NoL = np.where(lit, NoL, 1.0)  # the unlit pixels' terms are dropped below
+        h = L + V
+        has_h = _dot(h, h) >= 1e-12
+        H = safe_normalize(h, N)
+        NoH = np.maximum(_dot(N, H), 0.0)
+        VoH = np.clip(_dot(V, H), MIN_VOH, 1.0)
+        El = sheenAlbedo(lut, NoL, m.sheen_roughness)
+        scale = np.maximum(np.minimum(1.0 - sheen_max * Ev, 1.0 - sheen_max * El), 0.0)
+        fd = base[None, :] / PI
+        fs = D_GGX(NoH, a) * V_SmithGGXCorrelated(NoV, NoL, a) * F_schlick(CLOTH_F0, VoH)
+        f_sheen = sheen[None, :] * (D_charlie(NoH, a_s) * V_neubelt(NoV, NoL))[:, None]
+        c = np.where(has_h[:, None], scale[:, None] * (fd + fs[:, None]) + f_sheen, scale[:, None] * fd)
+        Lo += np.where(lit[:, None], c * Li * NoL[:, None], 0.0)
+    R = reflect(-V, N)
+    avg = env_radiance(N)
+    s_v = np.maximum(1.0 - sheen_max * Ev, 0.0)
+    env_base = base[None, :] * avg + F_schlick(CLOTH_F0, NoV)[:, None] * env_radiance(R)
+    return Lo + s_v[:, None] * env_base + sheen[None, :] * Ev[:, None] * avg
+
+
+# --- library.glsl --------------------------------------------------------------------------
+
+def ggxRoughness(roughness):
+    """Roughness clamped to [0.03, 1]; GGX alpha is its square."""
+    return float(np.clip(roughness, 0.03, 1.0))
+
+
+def D_ggx(NoH, NxH2, a):
+    """Isotropic GGX, a^2 / (pi ((N.H)^2 a^2 + |N x H|^2)^2)."""
+    a2 = a * a
+    d = NoH * NoH * a2 + NxH2
+    return a2 / (PI * d * d)
+
+
+def V_smithGGXCorrelated(NoV, NoL, a):
+    """Height-correlated Smith visibility, 1 / (4 N.V N.L) included."""
+    a2 = a * a
+    gv = NoL * np.sqrt(NoV * NoV * (1.0 - a2) + a2)
+    gl = NoV * np.sqrt(NoL * NoL * (1.0 - a2) + a2)
+    return 0.5 / np.maximum(gv + gl, 1e-8)
+
+
+def ggxLobe(f0, N, V, H, Li, NoL, NoV, a):
+    """(n, 3) D V F_schlick(f0, V.H) L_i (N.L); f0 (3,)."""
+    NoH = np.clip(_dot(N, H), 0.0, 1.0)
+    NxH = np.cross(N, H)
+    VoH = np.clip(_dot(V, H), MIN_VOH, 1.0)
+    g = D_ggx(NoH, _dot(NxH, NxH), a) * V_smithGGXCorrelated(NoV, NoL, a) * NoL
+    return g[:, None] * F_schlick(np.asarray(f0, dtype=np.float64), VoH) * Li
+
+
+def f0FromIor(ior):
+    r = (ior - 1.0) / (ior + 1.0)
+    return r * r
+
+
+def refract(i, n, eta):
+    """GLSL refract(I, N, eta), (n, 3): zero where k = 1 - eta^2 (1 - (N.I)^2) < 0."""
+    d = _dot(n, i)
+    k = 1.0 - eta * eta * (1.0 - d * d)
+    t = eta * i - (eta * d + np.sqrt(np.maximum(k, 0.0)))[:, None] * n
+    return np.where((k < 0.0)[:, None], 0.0, t)
+
+
+def refractedDirection(N, V, ior):
+    t = refract(-V, N, 1.0 / ior)
+    return np.where((_dot(t, t) > 1e-12)[:, None], t, reflect(-V, N))
+
+
+def _library_lights(lights, P, N, V, visibility):
+    """lightloop.glsl for the library shaders: per light (Li (n, 3), NoL (n,), lit (n,): a
+    direction and N.L > 0, hasH (n,), H (n, 3))."""
+    for k, light in enumerate(lights):
+        L, Li, ok = light_at(light, P)
+        Li = Li * light_visibility(visibility, k, len(P))
+        NoL = _dot(N, L)
+        h = L + V
+        yield Li, NoL, ok & (NoL > 0.0), _dot(h, h) >= 1e-12, safe_normalize(h, N)
+
+
+def _base_color(m, uv):
+    """(n, 4) baseColorFactor times the base texture at uv (repeat, bilinear) where there is one."""
+    base = np.asarray(m.base_color_factor, dtype=np.float64)[None, :]
+    if m.base_tex is not None:
+        return base * sample_bilinear(m.base_tex, uv, wrap="repeat")
+    return np.repeat(base, len(uv), axis=0)
+
+
+# --- chrome.frag ---------------------------------------------------------------------------
+
+def chromeReflection(f0, N, V, scale, env_radiance):
+    return F_schlick(np.asarray(f0, dtype=np.float64), _dot(N, V)) * scale * env_radiance(reflect(-V, N))
+
+
+def shade_chrome(material, lights, P, N, T, B, V, env_radiance, visibility=None):
+    """Linear radiance (n, 3) of chrome.frag; env_radiance as shade_paint's."""
+    m = material
+    rough = ggxRoughness(m.roughness)
+    a = rough * rough
+    f0 = np.asarray(m.base_color_factor[:3], dtype=np.float64)
+    NoV = np.maximum(_dot(N, V), MIN_NOV)
+    Lo = np.zeros_like(P)
+    for Li, NoL, lit, hasH, H in _library_lights(lights, P, N, V, visibility):
+        Lo += np.where((lit & hasH)[:, None], ggxLobe(f0, N, V, H, Li, NoL, NoV, a), 0.0)
+    return Lo + chromeReflection(f0, N, V, m.env_scale, env_radiance)
+
+
+# --- glass.frag ----------------------------------------------------------------------------
+
+def glassTransmittance(F, t, tint):
+    return ((1.0 - F) * t)[:, None] * tint
+
+
+def glassOpacity(Tr):
+    return np.clip(1.0 - Tr.sum(axis=1) / 3.0, 0.0, 1.0)
+
+
+def volumeAttenuation(color, thickness, inv_distance):
+    return np.power(np.maximum(np.asarray(color, dtype=np.float64), 1e-8), thickness * inv_distance)
+
+
+def shade_glass(material, lights, P, N, T, B, V, uv, env_radiance, visibility=None):
+    """glass.frag's two blend sources: (o_color (n, 4), o_transmit (n, 4)); see
+    `glass_blend` for what the framebuffer then holds."""
+    m = material
+    base = _base_color(m, uv)
+    rough = ggxRoughness(m.roughness)
+    t = float(np.clip(m.transmission, 0.0, 1.0))
+    f0 = f0FromIor(m.ior)
+    a = rough * rough
+    NoV = np.maximum(_dot(N, V), MIN_NOV)
+    F = F_schlick(f0, _dot(N, V))
+    diffuse = ((1.0 - F) * (1.0 - t))[:, None] * base[:, :3] / PI
+    Lo = np.zeros_like(P)
+    for Li, NoL, lit, hasH, H in _library_lights(lights, P, N, V, visibility):
+        Lo += np.where(lit[:, None], diffuse * Li * NoL[:, None], 0.0)
+        Lo += np.where((lit & hasH)[:, None], ggxLobe(np.full(3, f0), N, V, H, Li, NoL, NoV, a), 0.0)
+    Lo += F[:, None] * m.env_scale * env_radiance(reflect(-V, N))
+    Lo += diffuse * PI * m.env_scale * env_radiance(N)
+    Tr = glassTransmittance(F, t, base[:, :3])
+    one = np.ones((len(P), 1))
+    if m.thickness > 0.0:
+        att = volumeAttenuation(m.attenuation_color, m.thickness, 1.0 / m.attenuation_distance)
+        seen = m.env_scale * env_radiance(refractedDirection(N, V, m.ior))
+        return np.concatenate([Lo + Tr * att * seen, one], axis=1), np.zeros((len(P), 4))
+    A = glassOpacity(Tr)[:, None]
+    return np.concatenate([Lo, A], axis=1), np.concatenate([Tr, one - A], axis=1)
+
+
+def glass_blend(src0, src1, dst):
+    """The framebuffer after one glass fragment over `dst` (n, 4): dual-source blending with
+    (ONE, SRC1_COLOR) for rgb and (ONE, SRC1_ALPHA) for alpha: src0 + src1 * dst."""
+    return src0 + src1 * dst
+
+
+def tonemap_over_background(linear, background, exposure=1.0):
+    """tonemap.frag on a linear pixel (n, 4) (alpha = coverage): (n, 3) display values of the
+    radiance over alpha, tone mapped, mixed over `background` (sRGB-encoded rgb) by alpha."""
+    a = np.clip(linear[:, 3:4], 0.0, 1.0)
+    lin = np.where(a > 0.0, linear[:, :3] / np.where(a > 0.0, a, 1.0), 0.0)
+    return np.asarray(background[:3], dtype=np.float64)[None, :] * (1.0 - a) + tonemap(lin, exposure) * a
+
+
+# --- lamp.frag -----------------------------------------------------------------------------
+
+LAMP_LENS_F0 = 0.04
+
+
+def lampEmission(factor, strength, texel):
+    return np.asarray(factor, dtype=np.float64)[None, :] * strength * texel
+
+
+def lensReflection(N, V, scale, env_radiance):
+    return F_schlick(LAMP_LENS_F0, _dot(N, V))[:, None] * scale * env_radiance(reflect(-V, N))
+
+
+def shade_lamp(material, lights, P, N, T, B, V, uv, env_radiance, visibility=None):
+    """Linear radiance (n, 3) of lamp.frag."""
+    m = material
+    base = _base_color(m, uv)
+    texel = sample_bilinear(m.emissive_tex, uv, wrap="repeat")[:, :3] if m.emissive_tex is not None else 1.0
+    Lo = lampEmission(m.emissive, m.emissive_strength, texel * np.ones((len(P), 3))) + lensReflection(
+        N, V, m.env_scale, env_radiance)
+    for Li, NoL, lit, _, _ in _library_lights(lights, P, N, V, visibility):
+        Lo += np.where(lit[:, None], base[:, :3] / PI * Li * NoL[:, None], 0.0)
+    return Lo

@@ -3,7 +3,9 @@
 In:  a path, read and checked by `prep.gltf.read`. prep's own files carry
      `extensions.PREP_materials_shading` on their materials (prep/schema/
      PREP_materials_shading.md, keys and defaults in `prep.gltf.codes`); other files fall
-     back to core pbrMetallicRoughness plus KHR_materials_clearcoat / _anisotropy.
+     back to core pbrMetallicRoughness plus KHR_materials_clearcoat / _anisotropy, or, by
+     `_library_model`'s rules, to the shader library's chrome, glass (KHR_materials_
+     transmission, _ior, _volume) and lamp (emission, KHR_materials_emissive_strength).
 Out: a `RenderScene`: one `Batch` per material, holding every primitive that uses it,
      pre-transformed into world space (so one draw call draws all of a material's parts),
      plus the `Material`s and the world bounds.
@@ -17,7 +19,15 @@ Arrays in a Batch:
     linear or None, indices (m,) uint32 triangle list, parts: ((first_index, count), ...)
     one range per primitive instance (for the benchmark's one-draw-per-part mode),
     part_bounds (len(parts), 2, 3) float64 m: each range's world box (min, max) of the
-    vertices it uses (frustum culling, sorting of transparent parts).
+    vertices it uses (frustum culling, sorting of transparent parts), part_lods
+    (len(parts), 2) int64: each range's MSFT_lod group (index into RenderScene.lod_*, -1 for a
+    part without levels) and its level (0 the full mesh).
+
+Levels of detail: a node with MSFT_lod contributes every level as parts of its own (the
+levels' nodes take the node's place, so its world matrix, and its instances); the renderer
+draws one level per group (`renderer.lod_levels`). RenderScene.lod_thresholds (G, L) float64
+holds each group's MSFT_screencoverage (+inf past its own levels), lod_bounds (G, 2, 3) its
+level-0 world box. `n_triangles` counts level 0 (the scene as drawn up close).
 """
 
 from __future__ import annotations
@@ -44,6 +54,17 @@ class Material:
         flake fade distances in metres (start < end).
     pbr: base_color_factor (4,), base_tex (h, w, 4) float32 linear or None, metallic,
         roughness, anisotropy strength and rotation (rad), clearcoat and its roughness.
+    cloth: base_color_factor and roughness (as pbr's); normal_map (h, w, 3) float32 in glTF
+        normal-map encoding or None, sampled at TEXCOORD_0 * normal_tiling (sx, sy: the
+        normalTexture's KHR_texture_transform scale), xy scaled by normal_scale;
+        sheen_color (3,) linear and sheen_roughness (KHR_materials_sheen; black: no sheen).
+    chrome, glass, lamp (the shader library, prep/render/library.py; which core material
+        gets which: `_library_model`): base_color_factor (chrome: its rgb is f0), base_tex
+        (glass, lamp), roughness, env_scale; glass: ior (KHR_materials_ior), transmission
+        (KHR_materials_transmission), thickness (KHR_materials_volume thicknessFactor, 0:
+        thin-walled), attenuation_color and attenuation_distance (m, inf: none); lamp:
+        emissive (emissiveFactor, linear), emissive_strength
+        (KHR_materials_emissive_strength), emissive_tex (h, w, 3) float32 linear or None.
 
     Fields that a PREP_materials_shading key sets default to that key's default
     (`prep.gltf.codes`), so a Material built here and one read from a file that leaves the
@@ -87,6 +108,21 @@ class Material:
     anisotropy_rotation: float = 0.0
     clearcoat: float = 0.0
     clearcoat_roughness: float = 0.0
+    # cloth (base_color_factor and roughness above)
+    normal_map: np.ndarray | None = None
+    normal_tiling: tuple = (1.0, 1.0)
+    normal_scale: float = codes.NORMAL_TEXTURE_SCALE_DEFAULT
+    sheen_color: tuple = (0.0, 0.0, 0.0)      # KHR_materials_sheen's defaults
+    sheen_roughness: float = 0.0
+    # chrome, glass, lamp (base_color_factor, base_tex, roughness, env_scale above); glTF's defaults
+    ior: float = codes.IOR_DEFAULT
+    transmission: float = 0.0
+    thickness: float = 0.0
+    attenuation_color: tuple = (1.0, 1.0, 1.0)
+    attenuation_distance: float = float("inf")
+    emissive: tuple = (0.0, 0.0, 0.0)
+    emissive_strength: float = 1.0
+    emissive_tex: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,10 +136,14 @@ class Batch:
     colors: np.ndarray | None = None
     parts: tuple = ()
     part_bounds: np.ndarray | None = None
+    part_lods: np.ndarray | None = None
 
     @property
     def n_triangles(self) -> int:
-        return len(self.indices) // 3
+        """Level-0 triangles (every triangle of a batch without levels of detail)."""
+        if self.part_lods is None or len(self.part_lods) != len(self.parts):
+            return len(self.indices) // 3
+        return sum(c for (_, c), lv in zip(self.parts, self.part_lods[:, 1]) if lv == 0) // 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -113,6 +153,8 @@ class RenderScene:
     bounds_min: np.ndarray = field(default_factory=lambda: np.zeros(3))
     bounds_max: np.ndarray = field(default_factory=lambda: np.zeros(3))
     source: str = ""
+    lod_thresholds: np.ndarray | None = None
+    lod_bounds: np.ndarray | None = None
 
     @property
     def n_triangles(self) -> int:
@@ -135,21 +177,25 @@ class _Collect:
     idx: list = field(default_factory=list)
     parts: list = field(default_factory=list)
     bounds: list = field(default_factory=list)
+    lods: list = field(default_factory=list)
     n_vertices: int = 0
     n_indices: int = 0
 
 
-def build_scene(materials, items, source: str = "") -> RenderScene:
+def build_scene(materials, items, source: str = "", lod_thresholds=()) -> RenderScene:
     """A RenderScene from primitive instances.
 
     materials: list of Material; items: iterable of dicts with keys material (int),
     positions (n, 3), normals (n, 3) or None (then smooth normals are computed), indices
     (m,) or None, optional tangents (n, 4), uvs (n, 2), colors (n, 4), and matrix (4, 4)
-    world transform (column vectors, m). Instances are grouped by material; an attribute
+    world transform (column vectors, m), lod (group, level): the item is level `level` of
+    MSFT_lod group `group` (an index into `lod_thresholds`, a sequence of per-group
+    threshold sequences; absent: no levels). Instances are grouped by material; an attribute
     that some instances of a material lack is filled (tangent 0: the shader's fallback frame;
     uv 0; colour 1).
     """
     groups: dict[int, _Collect] = {}
+    group_box: dict[int, tuple] = {}
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     for it in items:
@@ -190,8 +236,14 @@ def build_scene(materials, items, source: str = "") -> RenderScene:
         g.n_indices += len(idx)
         used = pos[np.unique(idx)] if len(idx) else pos
         g.bounds.append((used.min(axis=0), used.max(axis=0)))
-        lo = np.minimum(lo, g.bounds[-1][0])
-        hi = np.maximum(hi, g.bounds[-1][1])
+        group, level = it.get("lod", (-1, 0))
+        g.lods.append((int(group), int(level)))
+        if level == 0:  # the coarser levels lie within (and are not what bounds a view)
+            lo = np.minimum(lo, g.bounds[-1][0])
+            hi = np.maximum(hi, g.bounds[-1][1])
+            if group >= 0:
+                glo, ghi = group_box.get(group, (g.bounds[-1][0], g.bounds[-1][1]))
+                group_box[group] = (np.minimum(glo, g.bounds[-1][0]), np.maximum(ghi, g.bounds[-1][1]))
 
     def cat(chunks, sizes, width, fill):
         if all(c is None for c in chunks):
@@ -205,11 +257,21 @@ def build_scene(materials, items, source: str = "") -> RenderScene:
         batches.append(Batch(material=mat, positions=np.concatenate(g.pos), normals=np.concatenate(g.nrm),
                              indices=np.concatenate(g.idx), tangents=cat(g.tan, sizes, 4, 0.0),
                              uvs=cat(g.uv, sizes, 2, 0.0), colors=cat(g.col, sizes, 4, 1.0),
-                             parts=tuple(g.parts), part_bounds=np.array(g.bounds, dtype=np.float64).reshape(-1, 2, 3)))
+                             parts=tuple(g.parts), part_bounds=np.array(g.bounds, dtype=np.float64).reshape(-1, 2, 3),
+                             part_lods=np.array(g.lods, dtype=np.int64).reshape(-1, 2)))
     if not batches:
         lo = hi = np.zeros(3)
+    n_groups = len(lod_thresholds)
+    width = max((len(t) for t in lod_thresholds), default=0)
+    thr = np.full((n_groups, max(width, 1)), np.inf)
+    box = np.zeros((n_groups, 2, 3))
+    for k, t in enumerate(lod_thresholds):
+        thr[k, :len(t)] = t
+        if k in group_box:
+            box[k] = group_box[k]
     return RenderScene(materials=tuple(materials), batches=tuple(batches), bounds_min=lo,
-                       bounds_max=hi, source=source)
+                       bounds_max=hi, source=source, lod_thresholds=thr if n_groups else None,
+                       lod_bounds=box if n_groups else None)
 
 
 def smooth_normals(pos: np.ndarray, idx: np.ndarray) -> np.ndarray:
@@ -318,6 +380,8 @@ def _material(g: Gltf, i: int, m: dict, images: dict) -> Material:
             peel_tiling=float(v("orangePeelTiling")),
             peel_scale=float(peel.get("scale", codes.NORMAL_TEXTURE_SCALE_DEFAULT)),
             env_scale=float(v("environmentScale")), **common)
+    if model == "cloth":
+        return _cloth_material(g, m, images, common)
     # Fallback: core metallic-roughness plus the KHR extensions prep writes beside its own.
     base_tex = pbr.get("baseColorTexture", {}).get("index")
     bt = _image(g, base_tex, images) if base_tex is not None else None
@@ -325,6 +389,9 @@ def _material(g: Gltf, i: int, m: dict, images: dict) -> Material:
         rgb = _srgb_to_linear(_rgb(bt))
         alpha = bt[..., 3:4] if bt.shape[-1] == 4 else np.ones(bt.shape[:2] + (1,))
         bt = np.concatenate([rgb, alpha], axis=-1).astype(np.float32)
+    library = _library_material(g, m, bt, images, common)  # chrome, glass, lamp
+    if library is not None:
+        return library
     aniso = ext.get(codes.KHR_MATERIALS_ANISOTROPY, {})
     cc = ext.get(codes.KHR_MATERIALS_CLEARCOAT, {})
     return Material(model="pbr", base_color_factor=tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1))),
@@ -336,8 +403,123 @@ def _material(g: Gltf, i: int, m: dict, images: dict) -> Material:
                     clearcoat_roughness=float(cc.get("clearcoatRoughnessFactor", 0.0)), **common)
 
 
-def load_gltf(path) -> RenderScene:
-    """Read `path` (.glb or .gltf) into a RenderScene; PrepError (one line, naming the file
+# The core material's textures: any of them keeps a smooth metal off the chrome model
+# (chrome.frag samples none).
+_CORE_TEXTURES = ("baseColorTexture", "metallicRoughnessTexture", "normalTexture", "occlusionTexture",
+                  "emissiveTexture")
+CHROME_MIN_METALLIC = 0.99
+CHROME_MAX_ROUGHNESS = 0.2
+
+
+def _library_model(m: dict) -> str | None:
+    """The shader-library model of core material `m` (one without a PREP_materials_shading
+    model prep knows), or None for pbr.frag. First match wins:
+
+      glass   KHR_materials_transmission transmissionFactor > 0 (glass.frag; emission ignored);
+      lamp    emissiveFactor * KHR_materials_emissive_strength nonzero in some channel
+              (lamp.frag; emissiveTexture optional, multiplied in);
+      chrome  metallicFactor >= 0.99 and roughnessFactor <= 0.2 (glTF's defaults 1 and 1), no
+              texture at all (base colour, metallic-roughness, normal, occlusion, emissive),
+              and neither KHR_materials_anisotropy strength nor KHR_materials_clearcoat factor
+              above 0 (chrome.frag renders neither; pbr.frag does).
+    """
+    ext = m.get("extensions", {})
+    pbr = m.get("pbrMetallicRoughness", {})
+    if float(ext.get(codes.KHR_MATERIALS_TRANSMISSION, {}).get("transmissionFactor", 0.0)) > 0.0:
+        return "glass"
+    strength = float(ext.get(codes.KHR_MATERIALS_EMISSIVE_STRENGTH, {}).get("emissiveStrength", 1.0))
+    if max(float(c) for c in m.get("emissiveFactor", (0.0, 0.0, 0.0))) * strength > 0.0:
+        return "lamp"
+    textured = any(k in pbr or k in m for k in _CORE_TEXTURES)
+    if (float(pbr.get("metallicFactor", 1.0)) >= CHROME_MIN_METALLIC
+            and float(pbr.get("roughnessFactor", 1.0)) <= CHROME_MAX_ROUGHNESS and not textured
+            and float(ext.get(codes.KHR_MATERIALS_ANISOTROPY, {}).get("anisotropyStrength", 0.0)) <= 0.0
+            and float(ext.get(codes.KHR_MATERIALS_CLEARCOAT, {}).get("clearcoatFactor", 0.0)) <= 0.0):
+        return "chrome"
+    return None
+
+
+def _library_material(g: Gltf, m: dict, base_tex, images: dict, common: dict) -> Material | None:
+    """The Material of a core material that `_library_model` gives a library model, else None.
+    base_tex: the decoded base colour texture (linear RGBA) or None. KHR_materials_ior's ior
+    is taken at >= 1 (below, f0 and refraction would describe a medium thinner than air);
+    KHR_materials_volume's thicknessFactor is in the mesh's units, taken as metres (the
+    node's scale is not applied), attenuationDistance > 0 (absent: infinite, no absorption)."""
+    model = _library_model(m)
+    if model is None:
+        return None
+    ext = m.get("extensions", {})
+    pbr = m.get("pbrMetallicRoughness", {})
+    volume = ext.get(codes.KHR_MATERIALS_VOLUME, {})
+    distance = float(volume.get("attenuationDistance", float("inf")))
+    emissive_tex = None
+    tex = m.get("emissiveTexture", {}).get("index")
+    if model == "lamp" and tex is not None:
+        emissive_tex = _srgb_to_linear(_rgb(_image(g, tex, images))).astype(np.float32)
+    return Material(
+        model=model, base_color_factor=tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1))),
+        base_tex=base_tex if model != "chrome" else None,
+        metallic=float(pbr.get("metallicFactor", 1.0)), roughness=float(pbr.get("roughnessFactor", 1.0)),
+        ior=max(float(ext.get(codes.KHR_MATERIALS_IOR, {}).get("ior", codes.IOR_DEFAULT)), 1.0),
+        transmission=float(np.clip(ext.get(codes.KHR_MATERIALS_TRANSMISSION, {}).get("transmissionFactor", 0.0),
+                                   0.0, 1.0)),
+        thickness=max(float(volume.get("thicknessFactor", 0.0)), 0.0),
+        attenuation_color=_vec3(volume.get("attenuationColor"), (1.0, 1.0, 1.0)),
+        attenuation_distance=distance if distance > 0.0 else float("inf"),
+        emissive=_vec3(m.get("emissiveFactor"), (0.0, 0.0, 0.0)),
+        emissive_strength=max(float(ext.get(codes.KHR_MATERIALS_EMISSIVE_STRENGTH, {}).get("emissiveStrength", 1.0)),
+                              0.0),
+        emissive_tex=emissive_tex, **common)
+
+
+def _add_mesh_items(items: list, j: dict, arrays, mesh: int, world, default: int, lod) -> None:
+    """Append meshes[mesh]'s triangle primitives, placed by `world`, to `items` (build_scene's
+    dicts); lod: (group, level) or None."""
+    for prim in j["meshes"][mesh]["primitives"]:
+        if prim.get("mode", codes.TRIANGLES) != codes.TRIANGLES:
+            continue  # lines and points are not shaded surfaces
+        attr = prim["attributes"]
+        if "POSITION" not in attr:
+            continue
+        color = arrays[attr["COLOR_0"]] if "COLOR_0" in attr else None
+        if color is not None and color.shape[1] == 3:
+            color = np.concatenate([color, np.ones((len(color), 1), color.dtype)], axis=1)
+        item = {
+            "material": prim.get("material", default), "positions": arrays[attr["POSITION"]],
+            "matrix": world,
+            "normals": arrays[attr["NORMAL"]] if "NORMAL" in attr else None,
+            "tangents": arrays[attr["TANGENT"]] if "TANGENT" in attr else None,
+            "uvs": arrays[attr["TEXCOORD_0"]] if "TEXCOORD_0" in attr else None,
+            "colors": color,
+            "indices": arrays[prim["indices"]].reshape(-1) if "indices" in prim else None,
+        }
+        if lod is not None:
+            item["lod"] = lod
+        items.append(item)
+
+
+def _cloth_material(g: Gltf, m: dict, images: dict, common: dict) -> Material:
+    """PREP_materials_shading model "cloth": every parameter from the core material and
+    KHR data (prep/schema/PREP_materials_shading.md): baseColorFactor, roughnessFactor, the
+    normalTexture (its scale, and KHR_texture_transform's scale as the tiling; offset and
+    rotation, which prep does not write, are not applied) and KHR_materials_sheen."""
+    pbr = m.get("pbrMetallicRoughness", {})
+    normal = m.get("normalTexture", {})
+    tiling = normal.get("extensions", {}).get(codes.KHR_TEXTURE_TRANSFORM, {}).get("scale", (1.0, 1.0))
+    sheen = m.get("extensions", {}).get(codes.KHR_MATERIALS_SHEEN, {})
+    return Material(
+        model="cloth", base_color_factor=tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1))),
+        roughness=float(pbr.get("roughnessFactor", 1.0)),
+        normal_map=None if normal.get("index") is None else _rgb(_image(g, normal["index"], images)).astype(np.float32),
+        normal_tiling=(float(tiling[0]), float(tiling[1])),
+        normal_scale=float(normal.get("scale", codes.NORMAL_TEXTURE_SCALE_DEFAULT)),
+        sheen_color=_vec3(sheen.get("sheenColorFactor"), (0.0, 0.0, 0.0)),
+        sheen_roughness=float(sheen.get("sheenRoughnessFactor", 0.0)), **common)
+
+
+def load_gltf(path, *, lods: bool = True) -> RenderScene:
+    """Read `path` (.glb or .gltf) into a RenderScene, with every MSFT_lod level (lods=False:
+    the full meshes alone, as a viewer without MSFT_lod sees the file); PrepError (one line, naming the file
     and, for bad content, the JSON path) for a missing, truncated, corrupt, inconsistent or
     non-glTF file (`prep.gltf.read`), before anything is drawn."""
     g = read_gltf(path)
@@ -348,26 +530,23 @@ def load_gltf(path) -> RenderScene:
     materials.append(Material(name="default", model="pbr", metallic=0.0, roughness=0.6))
     arrays = g.accessors
     items = []
-    for _, mesh, world in mesh_instances(g):
-        for prim in j["meshes"][mesh]["primitives"]:
-            if prim.get("mode", codes.TRIANGLES) != codes.TRIANGLES:
-                continue  # lines and points are not shaded surfaces
-            attr = prim["attributes"]
-            if "POSITION" not in attr:
-                continue
-            color = arrays[attr["COLOR_0"]] if "COLOR_0" in attr else None
-            if color is not None and color.shape[1] == 3:
-                color = np.concatenate([color, np.ones((len(color), 1), color.dtype)], axis=1)
-            items.append({
-                "material": prim.get("material", default), "positions": arrays[attr["POSITION"]],
-                "matrix": world,
-                "normals": arrays[attr["NORMAL"]] if "NORMAL" in attr else None,
-                "tangents": arrays[attr["TANGENT"]] if "TANGENT" in attr else None,
-                "uvs": arrays[attr["TEXCOORD_0"]] if "TEXCOORD_0" in attr else None,
-                "colors": color,
-                "indices": arrays[prim["indices"]].reshape(-1) if "indices" in prim else None,
-            })
-    scene = build_scene(materials, items, source=str(path))
+    nodes = j.get("nodes", [])
+    thresholds = []
+    for ni, mesh, world in mesh_instances(g):
+        levels = [(mesh, -1)]
+        lod = nodes[ni].get("extensions", {}).get(codes.MSFT_LOD) if lods else None
+        if lod is not None:
+            level_meshes = [nodes[k]["mesh"] for k in lod.get("ids", []) if "mesh" in nodes[k]]
+            cover = nodes[ni].get("extras", {}).get("MSFT_screencoverage")
+            cover = [float(c) for c in cover] if isinstance(cover, list) and all(
+                isinstance(c, (int, float)) for c in cover) else []
+            if level_meshes:
+                # Without (usable) thresholds the full mesh is always the one drawn.
+                thresholds.append(cover[: len(level_meshes) + 1] if cover else [0.0])
+                levels = [(m, len(thresholds) - 1) for m in [mesh] + level_meshes]
+        for level, (level_mesh, group) in enumerate(levels):
+            _add_mesh_items(items, j, arrays, level_mesh, world, default, (group, level) if group >= 0 else None)
+    scene = build_scene(materials, items, source=str(path), lod_thresholds=thresholds)
     if not scene.batches:
         raise PrepError("no triangles to render (no mesh with TRIANGLES primitives in the scene)", path=str(path))
     return scene

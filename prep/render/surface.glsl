@@ -13,7 +13,13 @@ in vec4 v_tangent;
 in vec2 v_uv;
 in vec4 v_color;
 
+#ifdef PREP_STEREO
+uniform vec3 u_eyes[2];                      // the two eyes' positions, world, m
+flat in int v_view;                          // which eye this fragment is of (mesh.vert)
+#define u_eye u_eyes[v_view]
+#else
 uniform vec3 u_eye;                          // camera position, world, m
+#endif
 uniform int u_num_lights;                    // 0..MAX_LIGHTS
 uniform vec4 u_light_vec[MAX_LIGHTS];        // w = 0: unit direction to the light; w = 1: position, m
 uniform vec3 u_light_radiance[MAX_LIGHTS];   // directional: L_i; point: intensity, L_i = I / d^2

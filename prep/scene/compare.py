@@ -47,7 +47,9 @@ def view_differences(full_path, reduced_path, *, views: int = 64, size: int = 25
     fov = 30.0
     dist = 1.1 * radius / np.sin(np.radians(fov) / 2.0)
     dirs = unseen_directions(views, seed) if directions is None else np.asarray(directions, dtype=np.float64)
-    renderer = Renderer((size, size), samples=4)
+    # No shadows: the shadow map is fitted to each file's part boxes, so its texels (and the
+    # shadow edges) would differ between the two files where the geometry does not.
+    renderer = Renderer((size, size), samples=4, shadows=False)
     try:
         renderer.set_environment(envmod.load(None, up=np.array([0.0, 1.0, 0.0])))
         gpus = [renderer.upload(full), renderer.upload(reduced)]
