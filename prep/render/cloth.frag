@@ -26,26 +26,12 @@ uniform samplerCube u_env;          // linear radiance
 uniform float u_env_max_lod;        // the cube's lowest mip (1 x 1 faces)
 
 const float CLOTH_F0 = 0.04;        // Schlick f0 of ior 1.5: ((1.5 - 1) / (1.5 + 1))^2
-const float MIN_ROUGHNESS = 0.03;   // as pbr.frag: alpha -> 0 makes D_GGX a delta
+const float MIN_ROUGHNESS = 0.03;   // as pbr.frag: alpha -> 0 makes D_ggx a delta
 const float MIN_SHEEN_ALPHA = 1e-3; // the Charlie exponent 1/a stays <= 1000
 
-// GGX / Trowbridge-Reitz, isotropic (Walter, Marschner, Li, Torrance 2007, eq. 33):
-// D = a^2 / (pi ((N.H)^2 (a^2 - 1) + 1)^2), a = roughness^2. The bracket is >= a^2 > 0.
-float D_GGX(float NoH, float a) {
-    float a2 = a * a;
-    float d = NoH * NoH * (a2 - 1.0) + 1.0;
-    return a2 / (PI * d * d);
-}
-
-// Height-correlated Smith masking-shadowing as a visibility G2 / (4 (N.L)(N.V))
-// (Heitz 2014, "Understanding the Masking-Shadowing Function", eq. 99; pbr.frag's V_smithGGX):
-// V = 0.5 / (N.L sqrt((N.V)^2 (1 - a^2) + a^2) + N.V sqrt((N.L)^2 (1 - a^2) + a^2)).
-float V_SmithGGXCorrelated(float NoV, float NoL, float a) {
-    float a2 = a * a;
-    float gv = NoL * sqrt(NoV * NoV * (1.0 - a2) + a2);
-    float gl = NoV * sqrt(NoL * NoL * (1.0 - a2) + a2);
-    return 0.5 / max(gv + gl, 1e-8);     // both terms vanish only at grazing N.V = N.L = 0
-}
+// The specular lobe's D_ggx and V_smithGGXCorrelated are library.glsl's (chrome, glass and
+// lamp share them).
+#include "library.glsl"
 
 // Charlie sheen distribution (Estevez & Kulla 2017, "Production Friendly Microfacet Sheen
 // BRDF", eq. 2; KHR_materials_sheen): D = (2 + 1/a) sin(theta_h)^(1/a) / (2 pi), a the sheen
@@ -100,7 +86,9 @@ void shadeLight(inout vec3 Lo, Surface s, Pixel px, LightSample l) {
     }
     float NoH = max(dot(s.N, l.H), 0.0);
     float VoH = clamp(dot(s.V, l.H), MIN_VOH, 1.0);
-    float fs = D_GGX(NoH, px.a) * V_SmithGGXCorrelated(px.NoV, l.NoL, px.a) * F_schlickScalar(CLOTH_F0, VoH);
+    vec3 NxH = cross(s.N, l.H);
+    float fs = D_ggx(NoH, dot(NxH, NxH), px.a) * V_smithGGXCorrelated(px.NoV, l.NoL, px.a)
+             * F_schlickScalar(CLOTH_F0, VoH);
     vec3 sheen = u_sheen_color * (D_charlie(NoH, px.aS) * V_neubelt(px.NoV, l.NoL));
     Lo += (scale * (fd + fs) + sheen) * l.Li * l.NoL;
 }

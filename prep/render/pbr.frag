@@ -25,13 +25,8 @@ float D_ggxAniso(float NoH, float ToH, float BoH, float at, float ab) {
     return 1.0 / (PI * at * ab * d * d);
 }
 
-// Height-correlated Smith visibility (Heitz 2014), isotropic alpha; NoV, NoL > 0.
-float V_smithGGX(float NoV, float NoL, float a) {
-    float a2 = a * a;
-    float gv = NoL * sqrt(NoV * NoV * (1.0 - a2) + a2);
-    float gl = NoV * sqrt(NoL * NoL * (1.0 - a2) + a2);
-    return 0.5 / max(gv + gl, 1e-8);     // both terms vanish only at grazing N.V = N.L = 0
-}
+// Height-correlated Smith visibility: library.glsl's V_smithGGXCorrelated (isotropic alpha).
+#include "library.glsl"
 
 struct Pixel {
     vec3 diffuse;             // base (1 - metallic) / pi
@@ -49,7 +44,7 @@ void shadeLight(inout vec3 Lo, Surface s, Pixel px, LightSample l) {
     float NoH = max(dot(s.N, l.H), 0.0);
     float VoH = clamp(dot(s.V, l.H), MIN_VOH, 1.0);
     float D = D_ggxAniso(NoH, dot(px.Ta, l.H), dot(px.Ba, l.H), px.at, px.a);
-    vec3 spec = D * V_smithGGX(px.NoV, l.NoL, px.a) * F_schlick(px.f0, VoH);
+    vec3 spec = D * V_smithGGXCorrelated(px.NoV, l.NoL, px.a) * F_schlick(px.f0, VoH);
     Lo += (px.diffuse + spec) * l.Li * l.NoL;
 }
 

@@ -275,24 +275,12 @@ def tonemap(radiance, exposure=1.0):
 # --- cloth.frag ----------------------------------------------------------------------------
 
 CLOTH_F0 = 0.04          # Schlick f0 of the cloth's dielectric base (ior 1.5)
-MIN_ROUGHNESS = 0.03     # as pbr.frag: alpha -> 0 makes D_GGX a delta
+MIN_ROUGHNESS = 0.03     # as pbr.frag: alpha -> 0 makes D_ggx a delta
 MIN_SHEEN_ALPHA = 1e-3   # the Charlie exponent 1/a stays <= 1000
 SHEEN_LUT_SIZE = 32      # the sheen albedo table's texels per side
 
 
-def D_GGX(NoH, a):
-    """GGX / Trowbridge-Reitz (Walter et al. 2007): a^2 / (pi ((N.H)^2 (a^2 - 1) + 1)^2)."""
-    a2 = a * a
-    d = NoH * NoH * (a2 - 1.0) + 1.0
-    return a2 / (PI * d * d)
-
-
-def V_SmithGGXCorrelated(NoV, NoL, a):
-    """Height-correlated Smith visibility (Heitz 2014), as pbr.frag's V_smithGGX."""
-    a2 = a * a
-    gv = NoL * np.sqrt(NoV * NoV * (1.0 - a2) + a2)
-    gl = NoV * np.sqrt(NoL * NoL * (1.0 - a2) + a2)
-    return 0.5 / np.maximum(gv + gl, 1e-8)
+# D_ggx and V_smithGGXCorrelated: the library's (below), as cloth.frag includes library.glsl.
 
 
 def D_charlie(NoH, a):
@@ -383,7 +371,8 @@ def shade_cloth(material, lights, P, N, T, B, V, uv, env_radiance, visibility=No
         El = sheenAlbedo(lut, NoL, m.sheen_roughness)
         scale = np.maximum(np.minimum(1.0 - sheen_max * Ev, 1.0 - sheen_max * El), 0.0)
         fd = base[None, :] / PI
-        fs = D_GGX(NoH, a) * V_SmithGGXCorrelated(NoV, NoL, a) * F_schlick(CLOTH_F0, VoH)
+        NxH = np.cross(N, H)
+        fs = D_ggx(NoH, _dot(NxH, NxH), a) * V_smithGGXCorrelated(NoV, NoL, a) * F_schlick(CLOTH_F0, VoH)
         f_sheen = sheen[None, :] * (D_charlie(NoH, a_s) * V_neubelt(NoV, NoL))[:, None]
         c = np.where(has_h[:, None], scale[:, None] * (fd + fs[:, None]) + f_sheen, scale[:, None] * fd)
         Lo += np.where(lit[:, None], c * Li * NoL[:, None], 0.0)
