@@ -71,8 +71,10 @@ def _stereo_and_mono(ctx, scene, pair, size, samples, passes):
     r = Renderer((2 * w, h), samples=samples, ctx=ctx, strict=True)
     gpu = r.upload(scene)
     try:
+        ctx.error  # reading clears what earlier renderers on this context left pending
         r.draw(gpu, pair, LIGHTS, stereo_passes=passes)
         r.finish_frame()
+        assert ctx.error == "GL_NO_ERROR"
         both = np.frombuffer(r.out_tex.read(), np.uint8).reshape(h, 2 * w, 4)[::-1]
         r.resize((w, h))
         mono = [r.render(gpu, eye, LIGHTS).image for eye in pair.eyes]

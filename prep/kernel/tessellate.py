@@ -74,6 +74,8 @@ class MeshSettings:
         max_seconds: the part's time budget for refinement rounds.
         algo: OCCT 2D mesher, "delabella" (default, measured faster) or "watson".
         max_rounds: refinement rounds at most.
+        optimize: after the guarantee, simplify each face's mesh as far as its exact
+            surface allows (`prep.kernel.optimize`); False keeps BRepMesh's mesh as refined.
     """
 
     chord_tolerance_mm: float
@@ -84,6 +86,7 @@ class MeshSettings:
     max_seconds: float = 300.0
     algo: str = "delabella"
     max_rounds: int = 8
+    optimize: bool = True
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,8 @@ class MeshReport:
     seconds_mesh: float
     seconds_measure: float
     message: str = ""
+    triangles_removed: int = 0
+    seconds_optimize: float = 0.0
 
 
 @dataclass
@@ -785,6 +790,12 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         for i, m in enumerate(meshes):
             if m is not None:
                 split_long_edges(faces[i], m, settings.max_edge_length_mm)
+    removed = 0
+    t_optimize = 0.0
+    if settings.optimize:
+        t0 = time.perf_counter()
+        removed = _optimize(faces, meshes, measured, targets, tol, settings)
+        t_optimize = time.perf_counter() - t0
     errs = np.array([face_err(i) for i in range(n_faces)])
     over_mask = errs > targets
     if status == "met" and np.any(errs > tol):
@@ -829,8 +840,32 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         seconds_mesh=t_mesh,
         seconds_measure=t_measure,
         message=message,
+        triangles_removed=removed,
+        seconds_optimize=t_optimize,
     )
     return part, report
+
+
+def _optimize(faces, meshes, measured, targets, tol: float, settings: MeshSettings) -> int:
+    """The optimize stage over every measured face (`prep.kernel.optimize`), in place on
+    `meshes`: returns the triangles removed. A face's limit is its guarantee target (the
+    request, or its B-rep's own tolerance where larger) less the quantization reserve,
+    and never above what the request allows unless the face measured more already."""
+    from prep.kernel.optimize import face_limit, optimize_face
+
+    removed = 0
+    for i, m in enumerate(meshes):
+        if m is None or not measured[i]:
+            continue
+        err = float(m.deviations.max(initial=0.0))
+        # A face held only to its B-rep's looser tolerance may keep that deviation, not
+        # grow to it: the request stays the bound wherever the face met it.
+        limit = (err if err <= targets[i] else None) if err > tol else face_limit(tol, err)
+        if limit is None:
+            continue
+        meshes[i], k = optimize_face(faces[i], m, limit, settings.angle_deg, settings.max_edge_length_mm)
+        removed += k
+    return removed
 
 
 # A face's mesh area may fall short of its surface area by the chord error (a flat

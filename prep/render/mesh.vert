@@ -7,7 +7,9 @@
 // Out: the same, interpolated, and gl_Position.
 //
 // PREP_STEREO (defined by the renderer for its stereo programs): instanced stereo. Every draw
-// call has two instances, one per eye (gl_InstanceID 0 left, 1 right), into one double-wide
+// call has two instances, one per eye (in_eye 0 left, 1 right: a per-instance attribute rather
+// than gl_InstanceID, which drivers list as an attribute at location -1 that moderngl's vertex
+// arrays then trip over with GL_INVALID_VALUE), into one double-wide
 // target: each eye's clip position is squeezed into its half of the clip volume,
 // x' = x / 2 -+ w / 2, and gl_ClipDistance[0] cuts what the eye's own frustum would have
 // cut at its inner edge (x <= w for the left eye, x >= -w for the right one), so each half
@@ -22,6 +24,7 @@ in vec4 in_color;
 
 #ifdef PREP_STEREO
 uniform mat4 u_view_projs[2];                // left, right eye
+in float in_eye;                             // per instance: 0 left, 1 right
 flat out int v_view;                         // the eye, for surface.glsl's u_eye
 out float gl_ClipDistance[1];
 #else
@@ -45,9 +48,9 @@ void main() {
     v_uv = in_uv;
     v_color = in_color;
 #ifdef PREP_STEREO
-    v_view = gl_InstanceID;
-    vec4 c = u_view_projs[gl_InstanceID] * vec4(in_position, 1.0);
-    float side = gl_InstanceID == 0 ? -1.0 : 1.0;
+    v_view = int(in_eye + 0.5);
+    vec4 c = u_view_projs[v_view] * vec4(in_position, 1.0);
+    float side = v_view == 0 ? -1.0 : 1.0;
     gl_ClipDistance[0] = c.w + side * c.x;
     gl_Position = vec4(0.5 * c.x + side * 0.5 * c.w, c.yzw);
 #else

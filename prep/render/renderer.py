@@ -222,6 +222,8 @@ class GpuScene:
         vaos = self.batches[i][2]
         if key not in vaos:
             content, ibo = self._content[i]
+            if key.endswith(STEREO):  # mesh.vert's per-instance eye index
+                content = content + [(self.renderer.eye_index_buffer(), "1f/i", "in_eye")]
             vaos[key] = self.renderer.ctx.vertex_array(self.renderer.program(key), content, index_buffer=ibo,
                                                        index_element_size=4, skip_errors=True)
         return vaos[key]
@@ -312,11 +314,18 @@ class Renderer:
         self.size = None
         self._targets = []
         self._half_width = False  # drawing one eye of a two-pass stereo frame (eye_aspect)
+        self._eye_index = None    # eye_index_buffer
         try:
             self.resize(size)
         except PrepError:
             self.release()
             raise
+
+    def eye_index_buffer(self):
+        """The stereo programs' per-instance attribute: (0, 1) float32, the eye of instance i."""
+        if self._eye_index is None:
+            self._eye_index = self.ctx.buffer(np.array([0.0, 1.0], np.float32).tobytes())
+        return self._eye_index
 
     def program(self, key: str):
         """Program `key`: a mono one compiled at start, or "MODEL+stereo" (mesh.vert's
@@ -472,7 +481,8 @@ class Renderer:
     def release(self):
         self._release_shadow()
         library.release(self)
-        for o in self._targets + list(self.programs.values()) + [self.fullscreen, self.dummy2d, self.env]:
+        extra = [self._eye_index] if self._eye_index is not None else []
+        for o in self._targets + list(self.programs.values()) + [self.fullscreen, self.dummy2d, self.env] + extra:
             o.release()
         if self.owns_ctx:
             self.ctx.release()

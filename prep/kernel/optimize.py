@@ -1,0 +1,214 @@
+"""Fewer triangles for the same measured deviation: simplify each face's mesh after the
+guarantee has met the tolerance, and keep only what the exact surface accepts.
+
+In:  one B-rep face, its measured `prep.kernel.tessellate._FaceMesh` (positions mm in the
+     part frame, exact-surface normals and (u, v), outward CCW triangles, the samples
+     `measure` filled) and the deviation it may reach (mm).
+Out: the face's mesh with fewer triangles over a subset of its own vertices, measured
+     (`cent_err`, `edge_err` filled as `measure` fills them), or the input unchanged where
+     no candidate passed the checks; and the triangles removed.
+Units: mm; angles in degrees.
+
+Why simplification after BRepMesh, not an anisotropic mesher (issue 14's candidates).
+BRepMesh places near-isotropic triangles on each face's (u, v) grid, so a cylinder or a
+gently curved panel, curved in one direction only, gets the triangles of a sphere. A
+quadric-error edge collapse finds the flat directions on its own: along a cylinder's
+rulings a collapse costs nothing, across them it costs the sag, so the triangles it leaves
+are long where the surface does not bend and short where it does, on every surface kind
+(B-splines included), not only on the analytic kinds a dedicated mesher would cover.
+meshoptimizer (almeshopt, as `prep.mesh.lod` uses it) does that at C speed and only drops
+vertices, so every kept vertex keeps its exact position, normal and (u, v).
+
+What keeps it safe, face by face:
+  * the face's boundary is locked vertex by vertex (`vertex_lock`): its B-rep edge polygons,
+    shared with the neighbouring faces, its seams (where OCCT duplicates the seam nodes, so
+    the seam is an open edge in the index topology) and its poles; the candidate must have
+    exactly the same open edges and no edge used more than twice. Conformity across faces,
+    the open-edge length and the non-manifold count are then what they were;
+  * every candidate is measured against the exact surface with `tessellate.distances` at
+    the samples `measure` uses (centroids, edge midpoints) and, because the triangles grow,
+    at three more interior points each (barycentric (4, 1, 1) / 6 and its rotations); it
+    must hold `limit`;
+  * no triangle folds: its geometric normal agrees with its corners' exact normals, and in
+    (u, v) it keeps the orientation every original triangle had;
+  * no new sliver: the smallest angle stays at least min(1 degree, the original's smallest);
+  * the angular deflection (MeshSettings.angle_deg) still holds: the largest angle between a
+    triangle's corner normals stays at most max(angle, the original's largest);
+  * with max_edge_length_mm, no edge grows past it.
+A candidate that fails is retried with a smaller error target (OPTIMIZE_FRACTIONS of the
+limit); when all fail, the face keeps its mesh.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from prep.kernel.tessellate import _FaceMesh, distances
+from prep.mesh.subdivide import unique_edges
+
+# Error targets given to meshoptimizer, as fractions of the face's limit, tried in order:
+# its quadric error measures the distance to the original facets, not to the surface,
+# which the facets' own sag adds to, so the first try aims under the limit and the later
+# ones lower still. Measured on rim.step and body_panel.step (see the report of issue 14).
+OPTIMIZE_FRACTIONS = (0.75, 0.45, 0.2)
+
+# The share of the tolerance the stage leaves unspent: `prep.gltf.quantize` picks the
+# position grid from the budget a part has left (tolerance minus measured deviation), and a
+# mesh that spent it all would be written in float32, larger.
+OPTIMIZE_RESERVE = 0.1
+
+# Interior samples, barycentric weights (rows), beside the centroid and edge midpoints.
+_INTERIOR = np.array([[4.0, 1.0, 1.0], [1.0, 4.0, 1.0], [1.0, 1.0, 4.0]]) / 6.0
+
+SLIVER_DEG = 1.0
+
+
+def face_limit(target_mm: float, face_error_mm: float) -> float | None:
+    """The deviation a face may reach in this stage, mm: its target less the reserve, but
+    never below what it measures already; None for a face over its target (the guarantee
+    did not hold it: leave it alone)."""
+    if not face_error_mm <= target_mm:
+        return None
+    return max((1.0 - OPTIMIZE_RESERVE) * target_mm, face_error_mm)
+
+
+def locked_vertices(tris: np.ndarray, n: int) -> np.ndarray:
+    """(n,) bool: vertices on an edge used by one triangle (B-rep edges, seams, poles) or
+    by more than two (left as they are), and vertices no triangle uses."""
+    edges, tri_edge = unique_edges(tris)
+    use = np.bincount(tri_edge.ravel(), minlength=len(edges))
+    lock = np.ones(n, dtype=bool)
+    lock[np.unique(tris)] = False
+    lock[edges[use != 2].ravel()] = True
+    return lock
+
+
+def _open_edges(tris: np.ndarray, n: int) -> tuple[np.ndarray, bool]:
+    """(sorted open-edge keys, whether some edge is used by more than two triangles), for
+    triangles over n vertices."""
+    edges, tri_edge = unique_edges(tris)
+    use = np.bincount(tri_edge.ravel(), minlength=len(edges))
+    keys = edges[use == 1, 0] * n + edges[use == 1, 1]
+    return np.sort(keys), bool((use > 2).any())
+
+
+def min_angles_deg(p: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """(t,) smallest interior angle of each triangle, degrees (0 for a degenerate one)."""
+    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
+    out = np.full(len(tris), 180.0)
+    for x, y, z in ((a, b, c), (b, c, a), (c, a, b)):
+        u, v = y - x, z - x
+        nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cos = np.einsum("ij,ij->i", u, v) / (nu * nv)
+        ang = np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0)))
+        out = np.minimum(out, ang)
+    return out
+
+
+def _facing(p, nor, tris) -> np.ndarray:
+    """(t,) dot of each triangle's geometric normal (unnormalised) with its corners'
+    summed exact normals: > 0 where it faces the way the surface does."""
+    g = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
+    return np.einsum("ij,ij->i", g, nor[tris].sum(axis=1))
+
+
+def _uv_sign(uv, tris) -> np.ndarray:
+    """(t,) sign of each triangle's signed area in (u, v)."""
+    d1, d2 = uv[tris[:, 1]] - uv[tris[:, 0]], uv[tris[:, 2]] - uv[tris[:, 0]]
+    return np.sign(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
+
+
+def _normal_spread_deg(nor, tris) -> np.ndarray:
+    """(t,) largest angle between two corner normals of each triangle, degrees."""
+    n = nor[tris]
+    cos = np.minimum.reduce([np.einsum("ij,ij->i", n[:, i], n[:, j]) for i, j in ((0, 1), (1, 2), (2, 0))])
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def _simplify(local: np.ndarray, tris: np.ndarray, lock: np.ndarray, error_mm: float) -> np.ndarray:
+    """meshoptimizer's edge collapse on one face: (t', 3) int64 over the same vertices.
+    `local`: (n, 3) float32 positions relative to the face's centre, mm."""
+    import almeshopt
+
+    idx = np.ascontiguousarray(tris.reshape(-1).astype(np.uint32))
+    # No attribute steers the collapses (weight 0): normals and (u, v) of kept vertices
+    # stay exact whatever is dropped, and the checks below judge the result.
+    attrs = np.zeros((len(local), 1), dtype=np.float32)
+    weights = np.zeros(1, dtype=np.float32)
+    flags = np.ascontiguousarray(np.where(lock, almeshopt.SIMPLIFY_VERTEX_LOCK, 0).astype(np.uint8))
+    # Target index count 0: the error bound decides how far it goes. Absolute error: mm.
+    out, _ = almeshopt.simplify_with_attributes(idx, local, attrs, weights, 0, float(error_mm),
+                                                vertex_lock=flags,
+                                                options=almeshopt.SIMPLIFY_ERROR_ABSOLUTE)
+    return out.reshape(-1, 3).astype(np.int64)
+
+
+def _samples(fm: _FaceMesh, tris: np.ndarray, edges: np.ndarray):
+    """Points (s, 3) mm and (u, v) guesses (s, 2): centroids, edge midpoints (in the order
+    `measure` fills cent_err and edge_err), then the interior points."""
+    p, uv = fm.positions, fm.uv
+    pts = [p[tris].mean(axis=1), p[edges].mean(axis=1)]
+    uvs = [uv[tris].mean(axis=1), uv[edges].mean(axis=1)]
+    for w in _INTERIOR:
+        pts.append(np.einsum("k,tkj->tj", w, p[tris]))
+        uvs.append(np.einsum("k,tkj->tj", w, uv[tris]))
+    return np.concatenate(pts), np.concatenate(uvs)
+
+
+def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
+                  max_edge_mm: float | None = None) -> tuple[_FaceMesh, int]:
+    """The face's mesh simplified as far as the checks above allow, with `limit_mm` as its
+    deviation bound, and the triangles removed (0 where it keeps `fm`). `fm` must be
+    measured (`measure` returned True); it is not changed."""
+    tris = fm.tris
+    n = len(fm.positions)
+    if len(tris) < 4 or len(fm.cent_err) != len(tris):
+        return fm, 0
+    lock = locked_vertices(tris, n)
+    if lock.all():
+        return fm, 0
+    open_before, nm_before = _open_edges(tris, n)
+    if nm_before:
+        return fm, 0
+    p, nor = fm.positions, fm.normals
+    facing0 = _facing(p, nor, tris)
+    if not (facing0 > 0).all():
+        return fm, 0  # a fold or pole fan already there: nothing to compare against
+    uv_sign0 = _uv_sign(fm.uv, tris)
+    uv_ok = bool((uv_sign0 == uv_sign0[0]).all() and uv_sign0[0] != 0)
+    min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris).min()))
+    spread = max(angle_deg, float(_normal_spread_deg(nor, tris).max()))
+    centre = (p.min(axis=0) + p.max(axis=0)) / 2
+    local = np.ascontiguousarray((p - centre).astype(np.float32))
+    for fraction in OPTIMIZE_FRACTIONS:
+        cand = _simplify(local, tris, lock, fraction * limit_mm)
+        if len(cand) >= len(tris) or len(cand) == 0:
+            return fm, 0  # nothing to gain at this error; lower targets gain less
+        keys, nm = _open_edges(cand, n)
+        if nm or not np.array_equal(keys, open_before):
+            continue
+        if not (_facing(p, nor, cand) > 0).all():
+            continue
+        if uv_ok and not (_uv_sign(fm.uv, cand) == uv_sign0[0]).all():
+            continue
+        if float(min_angles_deg(p, cand).min()) < min_angle:
+            continue
+        if float(_normal_spread_deg(nor, cand).max()) > spread:
+            continue
+        edges, _ = unique_edges(cand)
+        if max_edge_mm and float(np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1).max()) > max_edge_mm:
+            continue
+        pts, uvs = _samples(fm, cand, edges)
+        d = distances(face, pts, uvs)
+        if d is None or not (np.isfinite(d).all() and float(d.max(initial=0.0)) <= limit_mm):
+            continue
+        # Keep only the vertices the triangles still use (the border ones all are).
+        used = np.unique(cand)
+        remap = np.full(n, -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        t = len(cand)
+        out = _FaceMesh(p[used], nor[used], fm.uv[used], remap[cand], fm.fingerprint,
+                        cent_err=d[:t], edges=remap[edges], edge_err=d[t:t + len(edges)])
+        return out, len(tris) - t
+    return fm, 0
