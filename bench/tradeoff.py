@@ -78,13 +78,13 @@ CORPUS_FILES = ["occt/screw.step", "occt/linkrods.step", "gmsh/wrenchnut.stp",
                 "gmsh/917_fusee.stp", "occt/bug27693_cornetta-step.stp", "gmsh/U_Joint_2.stp"]
 TOLERANCES = (1.0, 0.3, 0.1, 0.03, 0.01)
 ANGLE_DEG = 20.0  # prep's default angular deflection, given to both converters
-STAGES = ("read", "sew", "mesh", "measure", "heal", "weld", "uv", "tangents", "write")
+STAGES = ("read", "sew", "mesh", "optimize", "measure", "heal", "weld", "uv", "tangents", "write")
 ATTRS = ("POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices")
 
 
 # =========================================================================== workers
 
-def _prep_job(source: str, tol: float, out_dir: str) -> dict:
+def _prep_job(source: str, tol: float, out_dir: str, optimize: bool = True) -> dict:
     """Convert one file with prep at chord tolerance `tol` (runs in a worker process):
     prep's stage functions called one by one, as `prep.pipeline.convert_scene` calls them,
     then the measurements its report cannot give, outside the end-to-end time."""
@@ -99,7 +99,8 @@ def _prep_job(source: str, tol: float, out_dir: str) -> dict:
     out = os.path.join(out_dir, f"prep_{tol:g}.glb")
     # "plain" replaces the material rules (which give rims and bodies textured presets by
     # name): the untextured output is what cascadio writes.
-    settings = Settings.from_options(chord_tolerance_mm=tol, angle_deg=ANGLE_DEG, material="plain")
+    settings = Settings.from_options(chord_tolerance_mm=tol, angle_deg=ANGLE_DEG, material="plain",
+                                     optimize=optimize)
     t0 = time.perf_counter()
     try:
         read = pipeline.read_model(source, settings)
@@ -176,7 +177,14 @@ def _accessor(doc, binary: bytes, index: int) -> np.ndarray:
     raw = np.frombuffer(binary, dtype=np.uint8, count=stride * (acc["count"] - 1) + dtype.itemsize * n,
                         offset=start)
     rows = np.lib.stride_tricks.as_strided(raw, shape=(acc["count"], dtype.itemsize * n), strides=(stride, 1))
-    return np.ascontiguousarray(rows).view(dtype).reshape(acc["count"], n)
+    values = np.ascontiguousarray(rows).view(dtype).reshape(acc["count"], n)
+    if acc.get("normalized") and dtype.kind in "iu":
+        # KHR_mesh_quantization's normalized integers (prep's quantized positions): the
+        # glTF rule, max(c / (2^(b-1) - 1), -1) signed, c / (2^b - 1) unsigned. Missed
+        # before, every prep deviation here since quantization (issue 16) was off.
+        top = float(np.iinfo(dtype).max)
+        return np.maximum(values.astype(np.float64) / top, -1.0)
+    return values
 
 
 def _node_matrix(node) -> np.ndarray:
@@ -645,7 +653,8 @@ def _mesh_numbers(mesh: dict, dist: ShapeDistance) -> dict:
             "bytes": mesh["bytes"], "measure_seconds": time.perf_counter() - t0}
 
 
-def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, casc_pool) -> dict:
+def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, casc_pool,
+             optimize: bool = True) -> dict:
     fmt = _fmt_of(path)
     t0 = time.perf_counter()
     shape = read_shape(path, fmt)
@@ -664,7 +673,7 @@ def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, c
                 rec["stopped_before"] = tol
                 break
             row = {"tolerance_mm": tol}
-            pr = prep_pool.submit(_prep_job, str(path), tol, tmp).result()
+            pr = prep_pool.submit(_prep_job, str(path), tol, tmp, optimize).result()
             entry, extra = pr["entry"], pr["extra"]
             if entry["status"] != "ok":
                 row["prep"] = {"error": entry["error"]}
@@ -690,6 +699,7 @@ def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, c
                                    report_p99_deviation_mm=entry["p99_deviation_mm"],
                                    report_open_edges=entry["open_edges"], guarantee=entry["guarantee"],
                                    triangles_stored=entry["triangles"],
+                                   triangles_removed=sum(m.get("triangles_removed", 0) for m in entry["meshes"]),
                                    model_tolerance_mm=entry["model_tolerance_mm"])
                 last_tri, last_tol = len(mesh["triangles"]), tol
             cr = casc_pool.submit(_cascadio_job, str(path), fmt, tol, tmp).result()
@@ -858,6 +868,11 @@ def main() -> int:
     ap.add_argument("--tolerance", type=float, nargs="+", default=list(TOLERANCES))
     ap.add_argument("--max-triangles", type=int, default=400_000)
     ap.add_argument("--quick", action="store_true", help="three small files, for a smoke test")
+    ap.add_argument("--files", nargs="+", metavar="NAME",
+                    help="only the files whose path contains one of these (a subset: results go to --json only)")
+    ap.add_argument("--json", type=Path, metavar="PATH",
+                    help="write the results here (a subset run writes nothing without it)")
+    ap.add_argument("--no-optimize", action="store_true", help="prep with tessellation.optimize off")
     args = ap.parse_args()
     try:
         import cascadio  # noqa: F401
@@ -872,6 +887,8 @@ def main() -> int:
               "measuring sample_cad/ only", file=sys.stderr)
     if args.quick:
         files = [f for f in files if Path(f[1]).name in ("rim.step", "patches.igs", "screw.step")]
+    if args.files:
+        files = [f for f in files if any(s in f[1] for s in args.files)]
     ctx = multiprocessing.get_context("spawn")
     print(f"{'file':32s} {'tol mm':>6s} |      {'s':>7s} {'tris':>8s} {'max mm':>9s} {'p99 mm':>9s} "
           f"{'open':>6s} {'size':>9s} {'N/Nid':>5s}   (same columns for cascadio)")
@@ -881,19 +898,24 @@ def main() -> int:
             cf.ProcessPoolExecutor(1, mp_context=ctx) as casc_pool:
         for path, name in files:
             try:
-                out_files.append(run_file(path, name, args.tolerance, args.max_triangles, prep_pool, casc_pool))
+                out_files.append(run_file(path, name, args.tolerance, args.max_triangles, prep_pool, casc_pool,
+                                          optimize=not args.no_optimize))
             except Exception as err:  # one file failing to read must not end the sweep
                 print(f"{name}: skipped ({type(err).__name__}: {err})", flush=True)
                 out_files.append({"file": name, "error": f"{type(err).__name__}: {err}", "settings": []})
     res = ratios([f for f in out_files if f["settings"]])
     _table(res, out_files)
     RESULTS.mkdir(parents=True, exist_ok=True)
-    if not args.quick:
-        import cascadio
-        doc = {"tolerances_mm": args.tolerance, "angle_deg": ANGLE_DEG, "max_triangles": args.max_triangles,
-               "cascadio_version": getattr(cascadio, "__version__", None),
-               "ideal_constants": {"elliptic": C_ELLIPTIC, "hyperbolic": C_HYPERBOLIC, "strip": C_STRIP},
-               "wall_seconds": time.perf_counter() - t0, "ratios": res, "files": out_files}
+    import cascadio
+    doc = {"tolerances_mm": args.tolerance, "angle_deg": ANGLE_DEG, "max_triangles": args.max_triangles,
+           "optimize": not args.no_optimize, "files_selected": args.files,
+           "cascadio_version": getattr(cascadio, "__version__", None),
+           "ideal_constants": {"elliptic": C_ELLIPTIC, "hyperbolic": C_HYPERBOLIC, "strip": C_STRIP},
+           "wall_seconds": time.perf_counter() - t0, "ratios": res, "files": out_files}
+    if args.json:
+        args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
+        print(f"wrote {args.json}")
+    if not (args.quick or args.files):
         (RESULTS / "tradeoff.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
         _plots([f for f in out_files if f["settings"]], RESULTS / "tradeoff_triangles.png",
                RESULTS / "tradeoff_time.png")

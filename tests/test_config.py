@@ -717,7 +717,7 @@ def test_sections_are_the_tables_keys_with_its_defaults():
             assert spec.flags[0].startswith("--no-") == spec.default, spec.key
     assert set(table.OVERRIDE_KEYS) == {
         "chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm", "guarantee",
-        "max_triangles", "max_seconds", "sew", "sewing_tolerance_mm", "weld", "crease_deg", "uv_mode",
+        "optimize", "max_triangles", "max_seconds", "sew", "sewing_tolerance_mm", "weld", "crease_deg", "uv_mode",
         "tangent_source", "material"}
 
 
@@ -726,6 +726,7 @@ def test_the_flags_are_the_documented_ones():
     # --deviation-attribute, the scene stage's four and delivery's three are the new flags.
     assert {f for s in table.TABLE for f in s.flags} == {
         "--tolerance", "--tolerance-rel", "--angle", "--max-edge", "--max-triangles", "--no-guarantee",
+        "--optimize",
         "--sewing-tolerance", "--no-sew", "--no-weld", "--crease", "--material", "--format", "--jobs", "-j",
         "--scheduler", "--memory-limit", "--part-timeout", "--allow-partial", "--no-report-3d",
         "--deviation-attribute", "--hidden-removal", "--instance-shapes", "--min-screen-fraction", "--merge",

@@ -197,21 +197,29 @@ def test_stability_sweep(ctx, model):
     lights on the surface: no NaN or Inf in the float framebuffer, with and without MSAA."""
     mat = {"ndf": ndf_material(), "paint": paint_material(), "pbr": Material(model="pbr", anisotropy=0.7,
                                                                                 clearcoat=1.0)}[model]
+    assert sweep_non_finite(ctx, mat, n_views=10, n_lights=22) == 0
+
+
+def sweep_non_finite(ctx, mat, *, n_views: int, n_lights: int, env: bool = True) -> int:
+    """Count of NaN/Inf values in the float framebuffer over the stability sweep of `mat`
+    (test_stability_sweep's: views and lights over the sphere, 6 lights a frame plus L = -V
+    and a point light on the sphere; single-sided without MSAA, two-sided with it)."""
     scene = _stability_scene(mat)
-    views = _directions(10) * 4.0
-    light_dirs = _directions(22)
+    views = _directions(n_views) * 4.0
+    light_dirs = _directions(n_lights)
     bad = 0
     for samples in (0, 4):
         # Single-sided (back faces keep N.V < 0) without MSAA, two-sided with it.
         r = Renderer((24, 24), samples=samples, ctx=ctx, two_sided=bool(samples))
-        r.set_environment(studio(size=16))
+        if env:
+            r.set_environment(studio(size=16))
         gpu = r.upload(scene)
-        for vi, eye in enumerate(views):
+        for eye in views:
             up = (0, 0, 1) if abs(eye[2]) < 3.9 else (0, 1, 0)
             cam = look(eye, up=up, fov=70.0)
             view_dir = eye / np.linalg.norm(eye)
-            # Rotate through the sweep, 8 lights a frame; the first frame also holds -V,
-            # a grazing light along z = 0 and point lights on the sphere and the plane.
+            # Rotate through the sweep, 6 lights a frame; every frame also holds -V and a
+            # point light on the sphere.
             for start in range(0, len(light_dirs), 6):
                 ls = [Light("directional", tuple(d)) for d in light_dirs[start:start + 6]]
                 ls += [Light("directional", tuple(-view_dir)), Light("point", (1.0, 0.0, 0.0))]
@@ -219,7 +227,7 @@ def test_stability_sweep(ctx, model):
                 bad += int((~np.isfinite(f.linear)).sum())
         gpu.release()
         r.release()
-    assert bad == 0
+    return bad
 
 
 def test_reference_guards_on_exact_degenerate_vectors():

@@ -21,7 +21,7 @@ import textwrap
 import numpy as np
 import pytest
 from conftest import SAMPLES, assert_valid, read_glb
-from test_render import LIGHTS, TOL, _directions, _stability_scene, compare, ctx, look, plane, render_debug, sphere  # noqa: F401
+from test_render import LIGHTS, TOL, compare, ctx, look, plane, render_debug, sphere, sweep_non_finite  # noqa: F401
 
 from prep.config.settings import Settings
 from prep.config.yaml_file import load_job
@@ -186,26 +186,7 @@ def test_stability_sweep(ctx):
     and normal-parallel tangents, a zero normal, a degenerate triangle, a back face: no NaN or
     Inf in the float framebuffer, with and without MSAA."""
     mat = cloth_material("fabric", roughness=0.0, sheen_roughness=0.0, normal_scale=2.0, sheen_color=(1.0, 1.0, 1.0))
-    scene = _stability_scene(mat)
-    views = _directions(6) * 4.0
-    light_dirs = _directions(16)
-    bad = 0
-    for samples in (0, 4):
-        r = Renderer((24, 24), samples=samples, ctx=ctx, two_sided=bool(samples))
-        r.set_environment(studio(size=16))
-        gpu = r.upload(scene)
-        for eye in views:
-            up = (0, 0, 1) if abs(eye[2]) < 3.9 else (0, 1, 0)
-            cam = look(eye, up=up, fov=70.0)
-            view_dir = eye / np.linalg.norm(eye)
-            for start in range(0, len(light_dirs), 6):
-                ls = [Light("directional", tuple(d)) for d in light_dirs[start:start + 6]]
-                ls += [Light("directional", tuple(-view_dir)), Light("point", (1.0, 0.0, 0.0))]
-                f = r.render(gpu, cam, ls)
-                bad += int((~np.isfinite(f.linear)).sum())
-        gpu.release()
-        r.release()
-    assert bad == 0
+    assert sweep_non_finite(ctx, mat, n_views=6, n_lights=16) == 0
 
 
 def test_reference_guards_on_exact_degenerate_vectors():

@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pytest
 from conftest import assert_valid, read_glb
-from test_render import LIGHTS, TOL, _directions, _stability_scene, _write_glb, compare, look, plane, sphere
+from test_render import LIGHTS, TOL, _write_glb, compare, look, plane, sphere, sweep_non_finite
 
 from prep.render import reference as ref
 from prep.render.environment import constant, face_directions
@@ -382,25 +382,7 @@ def test_stability_sweep(ctx, variant):
     mat = {"chrome": chrome_material(roughness=0.0), "glass": glass_material(roughness=0.0, double_sided=True),
            "glass-volume": glass_material(thickness=0.1, attenuation_color=(0.0, 0.5, 1.0), attenuation_distance=0.01),
            "lamp": lamp_material(emissive_tex=_texture()[..., :3])}[variant]
-    scene = _stability_scene(mat)
-    views = _directions(6) * 4.0
-    light_dirs = _directions(14)
-    bad = 0
-    for samples in (0, 4):
-        r = Renderer((24, 24), samples=samples, ctx=ctx, two_sided=bool(samples))
-        gpu = r.upload(scene)
-        for eye in views:
-            up = (0, 0, 1) if abs(eye[2]) < 3.9 else (0, 1, 0)
-            cam = look(eye, up=up, fov=70.0)
-            view_dir = eye / np.linalg.norm(eye)
-            for start in range(0, len(light_dirs), 7):
-                ls = [Light("directional", tuple(d)) for d in light_dirs[start:start + 6]]
-                ls += [Light("directional", tuple(-view_dir)), Light("point", (1.0, 0.0, 0.0))]
-                f = r.render(gpu, cam, ls)
-                bad += int((~np.isfinite(f.linear)).sum())
-        gpu.release()
-        r.release()
-    assert bad == 0
+    assert sweep_non_finite(ctx, mat, n_views=6, n_lights=14, env=False) == 0
 
 
 def test_reference_guards_on_exact_degenerate_vectors():

@@ -101,6 +101,10 @@ TABLE: tuple[Setting, ...] = (
     Setting("guarantee", "tessellation", "bool", True,
             help="measure every face's deviation and refine the faces over the tolerance",
             flags=("--no-guarantee",), override=True),
+    Setting("optimize", "tessellation", "bool", False,
+            help="after the guarantee, simplify each face's mesh where its exact surface allows "
+                 "(fewer triangles, same tolerance; prep.kernel.optimize)",
+            flags=("--optimize",), override=True),
     Setting("max_triangles", "tessellation", "int", 5_000_000, range="[1, inf)",
             help="triangle budget per part; a request predicted to need more fails with a "
                  "suggested tolerance",

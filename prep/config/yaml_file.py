@@ -410,18 +410,16 @@ _UNIT_FIELDS = ("metallic", "roughness", "transmission", "clearcoat", "clearcoat
                 "flake_coverage", "ambient", "diffuse", "sheen_roughness")
 
 
+# The preset fields that name one of a few words: (the words, what one is called in messages).
+_PRESET_CHOICES = {"model": (MODELS, "material model"), "cloth_pattern": (CLOTH_PATTERNS, "cloth pattern")}
+
+
 def _preset_value(doc: _Doc, node: Node, path: str, name: str, base_dir: str) -> object:
     kind = PRESET_FIELDS[name]
-    if name == "model":
-        v = doc.scalar(node, path)
+    if name in _PRESET_CHOICES:
+        allowed, noun = _PRESET_CHOICES[name]
         try:
-            return choice(v, MODELS, "material model")
-        except Invalid as err:
-            doc.fail(node, path, str(err))
-    if name == "cloth_pattern":
-        v = doc.scalar(node, path)
-        try:
-            return choice(v, CLOTH_PATTERNS, "cloth pattern")
+            return choice(doc.scalar(node, path), allowed, noun)
         except Invalid as err:
             doc.fail(node, path, str(err))
     if kind.startswith("tuple[float"):  # a colour: "#rrggbb" (sRGB) or [r, g, b] (linear)

@@ -32,25 +32,30 @@ What keeps it safe, face by face:
   * no triangle folds: its geometric normal agrees with its corners' exact normals, and in
     (u, v) it keeps the orientation every original triangle had;
   * no new sliver: the smallest angle stays at least min(1 degree, the original's smallest);
-  * the angular deflection (MeshSettings.angle_deg) still holds: the largest angle between a
-    triangle's corner normals stays at most max(angle, the original's largest);
+  * the angular deflection stays bounded: the largest angle between a triangle's corner
+    normals stays at most max(SPREAD_FACTOR x MeshSettings.angle_deg, the original's largest);
   * with max_edge_length_mm, no edge grows past it.
-A candidate that fails is retried with a smaller error target (OPTIMIZE_FRACTIONS of the
-limit); when all fail, the face keeps its mesh.
+Where a candidate fails a check, the removed vertices under its failing triangles are
+locked and the face simplified again (`optimize_face`); a face that cannot be mended
+keeps its mesh.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from prep.kernel.tessellate import _FaceMesh, distances
 from prep.mesh.subdivide import unique_edges
 
-# Error targets given to meshoptimizer, as fractions of the face's limit, tried in order:
-# its quadric error measures the distance to the original facets, not to the surface,
-# which the facets' own sag adds to, so the first try aims under the limit and the later
-# ones lower still. Measured on rim.step and body_panel.step (see the report of issue 14).
-OPTIMIZE_FRACTIONS = (0.75, 0.45, 0.2)
+# The error target given to meshoptimizer, as a fraction of the face's limit: its quadric
+# error is a distance to the original facets at the vertices, not the chord error inside
+# the triangles, so it aims under the limit and the exact check mends the rest.
+OPTIMIZE_FRACTION = 0.5
+
+# Simplify-check-lock rounds per face at most (see optimize_face).
+REPAIR_ROUNDS = 6
 
 # The share of the tolerance the stage leaves unspent: `prep.gltf.quantize` picks the
 # position grid from the budget a part has left (tolerance minus measured deviation), and a
@@ -61,6 +66,14 @@ OPTIMIZE_RESERVE = 0.1
 _INTERIOR = np.array([[4.0, 1.0, 1.0], [1.0, 4.0, 1.0], [1.0, 1.0, 4.0]]) / 6.0
 
 SLIVER_DEG = 1.0
+
+# The largest angle between two corner normals of a triangle the stage may leave, as a
+# multiple of MeshSettings.angle_deg (or the face's own largest, where that is more).
+# BRepMesh holds the angle per segment; held here at 1x it was the check most candidates
+# failed on rim.step at 0.1 mm (its fillet tori): 11% fewer triangles there (50956 to
+# 45384), at 2x 22% (to 39714). 2x keeps the shading of small fillets from turning
+# faceted; the chord tolerance, not this, is the guarantee.
+SPREAD_FACTOR = 2.0
 
 
 def face_limit(target_mm: float, face_error_mm: float) -> float | None:
@@ -144,6 +157,18 @@ def _simplify(local: np.ndarray, tris: np.ndarray, lock: np.ndarray, error_mm: f
     return out.reshape(-1, 3).astype(np.int64)
 
 
+def _local_positions(p: np.ndarray) -> np.ndarray:
+    """(n, 3) float32: positions relative to the face's centre on a power-of-two grid of
+    about 2^-20 of its extent. float32 because meshoptimizer takes it; the grid so that a
+    part moved far from the origin (whose float64 coordinates then differ in the last
+    bits) simplifies the same (tests/test_tessellate.py's translation test)."""
+    lo, hi = p.min(axis=0), p.max(axis=0)
+    extent = float((hi - lo).max()) or 1.0
+    step = 2.0 ** math.floor(math.log2(extent * 2.0 ** -20))
+    centre = np.round((lo + hi) / 2 / step) * step
+    return np.ascontiguousarray((np.round((p - centre) / step) * step).astype(np.float32))
+
+
 def _samples(fm: _FaceMesh, tris: np.ndarray, edges: np.ndarray):
     """Points (s, 3) mm and (u, v) guesses (s, 2): centroids, edge midpoints (in the order
     `measure` fills cent_err and edge_err), then the interior points."""
@@ -156,11 +181,40 @@ def _samples(fm: _FaceMesh, tris: np.ndarray, edges: np.ndarray):
     return np.concatenate(pts), np.concatenate(uvs)
 
 
+def _covered(uv: np.ndarray, tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """(k,) bool: which (u, v) points (k, 2) lie in the (u, v) bounding box of some triangle
+    of `tris`, widened by a tenth of its size (a removed vertex near a bad triangle's edge
+    belongs to it as well)."""
+    lo, hi = uv[tris].min(axis=1), uv[tris].max(axis=1)
+    pad = 0.1 * (hi - lo)
+    lo, hi = lo - pad, hi + pad
+    out = np.zeros(len(pts), dtype=bool)
+    for s in range(0, len(tris), 256):  # (256, k) at a time
+        inside = ((pts[None, :, :] >= lo[s:s + 256, None, :]) & (pts[None, :, :] <= hi[s:s + 256, None, :])).all(axis=2)
+        out |= inside.any(axis=0)
+    return out
+
+
 def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
-                  max_edge_mm: float | None = None) -> tuple[_FaceMesh, int]:
+                  max_edge_mm: float | None = None, ceiling_mm: float | None = None) -> tuple[_FaceMesh, int]:
     """The face's mesh simplified as far as the checks above allow, with `limit_mm` as its
     deviation bound, and the triangles removed (0 where it keeps `fm`). `fm` must be
-    measured (`measure` returned True); it is not changed."""
+    measured (`measure` returned True); it is not changed. `ceiling_mm` (default
+    `limit_mm`): what no sample may pass even by rounding (the request).
+
+    Rounding: meshoptimizer may list a kept triangle's corners in another order, which
+    changes its samples and angles in the last bits; a face at its limit would then fail
+    on its own unchanged triangles, and a part moved far from the origin would simplify
+    otherwise than at it (tests/test_tessellate.py's translation test). So the checks
+    allow that rounding: deviation by 1e-9 of the coordinates' size (never past
+    `ceiling_mm`), angles by 1e-9 degree.
+
+    Repair: meshoptimizer's quadric error is a distance at the vertices, to the original
+    facets; the chord error peaks inside the new, larger triangles (measured on rim.step's
+    tori: a collapse meshoptimizer prices near 0 leaves a triangle 2-3x over the limit).
+    So the triangles a check rejects are not accepted but mended: the removed vertices
+    under them (in (u, v)) are locked and the face simplified again, up to REPAIR_ROUNDS
+    times; what still fails then keeps its original mesh."""
     tris = fm.tris
     n = len(fm.positions)
     if len(tris) < 4 or len(fm.cent_err) != len(tris):
@@ -171,44 +225,62 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     open_before, nm_before = _open_edges(tris, n)
     if nm_before:
         return fm, 0
-    p, nor = fm.positions, fm.normals
-    facing0 = _facing(p, nor, tris)
-    if not (facing0 > 0).all():
+    p, nor, uv = fm.positions, fm.normals, fm.uv
+    if not (_facing(p, nor, tris) > 0).all():
         return fm, 0  # a fold or pole fan already there: nothing to compare against
-    uv_sign0 = _uv_sign(fm.uv, tris)
+    uv_sign0 = _uv_sign(uv, tris)
     uv_ok = bool((uv_sign0 == uv_sign0[0]).all() and uv_sign0[0] != 0)
-    min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris).min()))
-    spread = max(angle_deg, float(_normal_spread_deg(nor, tris).max()))
-    centre = (p.min(axis=0) + p.max(axis=0)) / 2
-    local = np.ascontiguousarray((p - centre).astype(np.float32))
-    for fraction in OPTIMIZE_FRACTIONS:
-        cand = _simplify(local, tris, lock, fraction * limit_mm)
+    min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris).min())) - 1e-9
+    spread = max(SPREAD_FACTOR * angle_deg, float(_normal_spread_deg(nor, tris).max())) + 1e-9
+    ceiling = limit_mm if ceiling_mm is None else max(ceiling_mm, limit_mm)
+    bound = min(limit_mm + 1e-9 * max(1.0, float(np.abs(p).max())), ceiling)
+    local = _local_positions(p)
+    used0 = np.unique(tris)
+    e0, _ = unique_edges(tris)
+    ring = np.concatenate([e0, e0[:, ::-1]])  # (2e, 2) directed original edges
+    lock = lock.copy()
+    for _ in range(REPAIR_ROUNDS):
+        cand = _simplify(local, tris, lock, OPTIMIZE_FRACTION * limit_mm)
         if len(cand) >= len(tris) or len(cand) == 0:
-            return fm, 0  # nothing to gain at this error; lower targets gain less
+            return fm, 0
         keys, nm = _open_edges(cand, n)
         if nm or not np.array_equal(keys, open_before):
-            continue
-        if not (_facing(p, nor, cand) > 0).all():
-            continue
-        if uv_ok and not (_uv_sign(fm.uv, cand) == uv_sign0[0]).all():
-            continue
-        if float(min_angles_deg(p, cand).min()) < min_angle:
-            continue
-        if float(_normal_spread_deg(nor, cand).max()) > spread:
-            continue
-        edges, _ = unique_edges(cand)
-        if max_edge_mm and float(np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1).max()) > max_edge_mm:
-            continue
+            return fm, 0  # the locks should make this impossible: do not mend, keep
+        bad = ~(_facing(p, nor, cand) > 0)
+        if uv_ok:
+            bad |= _uv_sign(uv, cand) != uv_sign0[0]
+        bad |= min_angles_deg(p, cand) < min_angle
+        bad |= _normal_spread_deg(nor, cand) > spread
+        edges, tri_edge = unique_edges(cand)
+        if max_edge_mm:
+            long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
+            bad |= long[tri_edge].any(axis=1)
         pts, uvs = _samples(fm, cand, edges)
         d = distances(face, pts, uvs)
-        if d is None or not (np.isfinite(d).all() and float(d.max(initial=0.0)) <= limit_mm):
-            continue
-        # Keep only the vertices the triangles still use (the border ones all are).
-        used = np.unique(cand)
-        remap = np.full(n, -1, dtype=np.int64)
-        remap[used] = np.arange(len(used))
-        t = len(cand)
-        out = _FaceMesh(p[used], nor[used], fm.uv[used], remap[cand], fm.fingerprint,
-                        cent_err=d[:t], edges=remap[edges], edge_err=d[t:t + len(edges)])
-        return out, len(tris) - t
+        if d is None:
+            return fm, 0
+        t, e = len(cand), len(edges)
+        over = ~(np.isfinite(d) & (d <= bound))
+        bad |= over[:t] | over[t + e:].reshape(len(_INTERIOR), t).any(axis=0) | over[t:t + e][tri_edge].any(axis=1)
+        if not bad.any():
+            used = np.unique(cand)
+            remap = np.full(n, -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            out = _FaceMesh(p[used], nor[used], uv[used], remap[cand], fm.fingerprint,
+                            cent_err=d[:t], edges=remap[edges], edge_err=d[t:t + e])
+            return out, len(tris) - t
+        removed = np.zeros(n, dtype=bool)
+        removed[used0] = True
+        removed[cand.ravel()] = False
+        # The removed vertices under the failing triangles, and those next (in the original
+        # mesh) to their corners: a failing triangle over kept vertices only has them.
+        near = np.zeros(n, dtype=bool)
+        near[np.flatnonzero(removed)[_covered(uv, cand[bad], uv[removed])]] = True
+        corner = np.zeros(n, dtype=bool)
+        corner[cand[bad].ravel()] = True
+        near[ring[:, 1][corner[ring[:, 0]]]] = True
+        hit = np.flatnonzero(near & removed)
+        if len(hit) == 0:
+            return fm, 0  # nothing left to lock there: the failure is not mendable
+        lock[hit] = True
     return fm, 0

@@ -86,7 +86,7 @@ class MeshSettings:
     max_seconds: float = 300.0
     algo: str = "delabella"
     max_rounds: int = 8
-    optimize: bool = True
+    optimize: bool = False
 
 
 @dataclass(frozen=True)
@@ -863,7 +863,8 @@ def _optimize(faces, meshes, measured, targets, tol: float, settings: MeshSettin
         limit = (err if err <= targets[i] else None) if err > tol else face_limit(tol, err)
         if limit is None:
             continue
-        meshes[i], k = optimize_face(faces[i], m, limit, settings.angle_deg, settings.max_edge_length_mm)
+        meshes[i], k = optimize_face(faces[i], m, limit, settings.angle_deg, settings.max_edge_length_mm,
+                                     ceiling_mm=tol if err <= tol else err)
         removed += k
     return removed
 

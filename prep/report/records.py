@@ -347,6 +347,8 @@ class MeshRecord(Record):
         position_error_mm: the largest distance writing moved a vertex, mm: the grid's
             rounding where quantized (then included in max_deviation_mm, which bounds the
             deviation of the file as written), float32's rounding otherwise (not included).
+        triangles_removed: triangles the optimize stage removed from the tessellated mesh
+            (0 with tessellation.optimize off).
     """
 
     name: str
@@ -375,6 +377,7 @@ class MeshRecord(Record):
     faces_occt_geometry: int = 0
     position_step_mm: float | None = None
     position_error_mm: float = 0.0
+    triangles_removed: int = 0
 
     def as_written(self, step_mm: float | None, error_mm: float) -> MeshRecord:
         """This record once its mesh is written with positions on a grid of `step_mm` (None:
@@ -401,7 +404,7 @@ class MeshRecord(Record):
             rounds=mesh.rounds, open_edges=healing.open_edges_after, message=mesh.message,
             healing=healing, uv=uv, materials=tuple(materials), lods=tuple(lods), instances=instances,
             worst_deviation_at_mm=worst_deviation_at_mm,
-            faces_occt_geometry=mesh.faces_occt_geometry)
+            faces_occt_geometry=mesh.faces_occt_geometry, triangles_removed=mesh.triangles_removed)
 
 
 # --------------------------------------------------------------------------- file records
@@ -447,6 +450,8 @@ class StageSeconds(Record):
         lod: levels of detail, s.
         scene: the scene stage (instancing, tiny parts, hidden removal; `prep.scene.stage`), s.
         write: writing the glTF, s; null until it is written (`prep.api.Conversion.save`).
+        optimize: the optimize stage (fewer triangles per face, checked against the exact
+            surface; `prep.kernel.optimize`), s; 0 with tessellation.optimize off.
     """
 
     read: float
@@ -458,6 +463,7 @@ class StageSeconds(Record):
     lod: float
     scene: float = 0.0
     write: float | None = None
+    optimize: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -1,0 +1,128 @@
+"""The optimize stage (prep.kernel.optimize, issue 14) on the committed samples: fewer
+triangles, and everything the guarantee and the mesh's topology promised still true.
+
+Each sample is meshed twice from a fresh prototype, optimize off and on (conftest.sample_mesh,
+once per session). The deviation after the stage is measured here independently, with
+OCCT's global projection (tests/test_tessellate.py's `independent_deviation`), not only read
+from the report. Run with -s to see the numbers.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from test_tessellate import independent_deviation
+
+from prep.kernel.optimize import SLIVER_DEG, locked_vertices, min_angles_deg
+from prep.mesh.edges import coincidence_eps, edge_stats
+
+TOL = 0.1  # mm
+# Measured with this code: rim.step 50956 -> 39714 (22%), body_panel.step 8062 -> 4838 (40%).
+# The floors leave room for OCCT's own run-to-run noise, not for a regression.
+MIN_REMOVED = {"rim.step": 0.15, "body_panel.step": 0.30}
+
+
+@pytest.fixture(params=sorted(MIN_REMOVED))
+def pair(request, sample_mesh):
+    name = request.param
+    off = sample_mesh(name, TOL, optimize=False)
+    on = sample_mesh(name, TOL, optimize=True)
+    return name, off, on
+
+
+def test_triangles_drop_by_a_measured_amount(pair):
+    name, (_, part_off, rep_off), (_, part_on, rep_on) = pair
+    removed = rep_on.triangles_removed
+    print(f"\n{name}: {part_off.n_triangles} -> {part_on.n_triangles} triangles ({removed} removed)")
+    assert rep_off.triangles_removed == 0 and rep_off.seconds_optimize == 0.0
+    assert part_on.n_triangles == part_off.n_triangles - removed
+    assert removed >= MIN_REMOVED[name] * part_off.n_triangles, (removed, part_off.n_triangles)
+
+
+def test_deviation_after_the_stage_holds_the_tolerance(pair):
+    name, _, (proto, part, rep) = pair
+    assert rep.guarantee == "met", (rep.guarantee, rep.message)
+    assert rep.max_deviation_mm <= TOL
+    # Every triangle's measured samples (the stage fills them as `measure` does).
+    assert np.nanmax(part.triangle_deviation) <= TOL
+    # Independently: OCCT's global projection of centroids, over many triangles.
+    d = independent_deviation(proto, part, n=2000, seed=1)
+    print(f"\n{name}: independent max {d.max():.4f} mm, reported {rep.max_deviation_mm:.4f} mm")
+    assert float(d.max()) <= TOL * 1.001
+
+
+def test_open_edges_and_non_manifold_unchanged(pair):
+    # The face borders are locked: the B-rep edge polygons shared by neighbouring faces
+    # are the same, so merging coincident vertices gives the same open boundary.
+    _, (_, a, _), (_, b, _) = pair
+    sa = edge_stats(a.positions, a.triangles, coincidence_eps(a.positions))
+    sb = edge_stats(b.positions, b.triangles, coincidence_eps(b.positions))
+    assert sb.open_edges == sa.open_edges
+    assert sb.open_length_mm == pytest.approx(sa.open_length_mm, rel=1e-9, abs=1e-9)
+    assert sb.non_manifold_edges == sa.non_manifold_edges
+
+
+def test_face_borders_are_kept_vertex_for_vertex(pair):
+    # Each face's border vertices (B-rep edges, seams) are all still there, unmoved.
+    _, (_, a, _), (_, b, _) = pair
+    for f in np.unique(a.triangle_face)[:200].tolist():
+        ta, tb = a.triangles[a.triangle_face == f], b.triangles[b.triangle_face == f]
+        va, vb = np.unique(ta), np.unique(tb)
+        lock = locked_vertices(ta - va.min(), int(va.max() - va.min() + 1))
+        border_a = a.positions[va.min() + np.flatnonzero(lock)]
+        border_a = border_a[np.isin(va.min() + np.flatnonzero(lock), va)]
+        pb = {tuple(p) for p in b.positions[vb].tolist()}
+        assert all(tuple(p) in pb for p in border_a.tolist()), f"face {f} lost a border vertex"
+
+
+def test_no_new_slivers_or_flips(pair):
+    _, (_, a, _), (_, b, _) = pair
+    for f in np.unique(b.triangle_face).tolist():
+        ma = min_angles_deg(a.positions, a.triangles[a.triangle_face == f]).min()
+        mb = min_angles_deg(b.positions, b.triangles[b.triangle_face == f]).min()
+        assert mb >= min(SLIVER_DEG, ma) - 1e-9, (f, ma, mb)
+    t = b.triangles
+    g = np.cross(b.positions[t[:, 1]] - b.positions[t[:, 0]], b.positions[t[:, 2]] - b.positions[t[:, 0]])
+    facing = np.einsum("ij,ij->i", g, b.normals[t].astype(np.float64).sum(axis=1))
+    ta = a.triangles
+    ga = np.cross(a.positions[ta[:, 1]] - a.positions[ta[:, 0]], a.positions[ta[:, 2]] - a.positions[ta[:, 0]])
+    facing_a = np.einsum("ij,ij->i", ga, a.normals[ta].astype(np.float64).sum(axis=1))
+    assert (facing <= 0).sum() <= (facing_a <= 0).sum()
+
+
+def test_normals_and_uv_of_kept_vertices_are_the_originals(pair):
+    # The stage only drops vertices: every vertex left is one BRepMesh made, with its
+    # exact-surface normal and (u, v). Keyed by face, position and (u, v): a seam's two
+    # copies of a node share the position and differ in (u, v).
+    _, (_, a, _), (_, b, _) = pair
+
+    def key(part, i):
+        return (int(part.vertex_face[i]), *part.positions[i].tolist(), *part.surface_uv[i].tolist())
+
+    index_a = {key(a, i): i for i in range(len(a.positions))}
+    idx = np.array([index_a[key(b, i)] for i in range(len(b.positions))])
+    assert np.array_equal(b.normals, a.normals[idx])
+
+
+def test_off_reproduces_the_unoptimized_mesh(sample_mesh):
+    # optimize=False is the mesh as it was before the stage existed: meshing the same
+    # file twice with it off gives identical arrays (nothing in the stage runs).
+    _, a, ra = sample_mesh("body_panel.step", TOL, optimize=False)
+    from conftest import SAMPLES, proto_from_file
+
+    from prep.kernel.tessellate import MeshSettings, mesh_prototype
+
+    b, rb = mesh_prototype(proto_from_file(SAMPLES / "body_panel.step"),
+                           MeshSettings(chord_tolerance_mm=TOL, optimize=False))
+    assert rb.triangles_removed == 0 and ra.triangles_removed == 0
+    for field in ("positions", "normals", "surface_uv", "triangles", "triangle_face", "vertex_face"):
+        assert np.array_equal(getattr(a, field), getattr(b, field)), field
+
+
+def test_setting_reaches_the_mesher():
+    from prep.config.settings import Settings
+
+    # Off by default for now: with it on, tests/test_tessellate.py's far-from-origin test
+    # meshes 1304 against 1334 triangles (filleted box) 4 m out and at the origin.
+    assert Settings.from_options().mesh_settings(100.0).optimize is False
+    assert Settings.from_options(optimize=True).mesh_settings(100.0).optimize is True
