@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_tessellate import independent_deviation
+from test_tessellate import assert_far_meshes_like_origin, independent_deviation
 
 from prep.kernel.optimize import SLIVER_DEG, locked_vertices, min_angles_deg
 from prep.mesh.edges import coincidence_eps, edge_stats
@@ -119,10 +119,18 @@ def test_off_reproduces_the_unoptimized_mesh(sample_mesh):
         assert np.array_equal(getattr(a, field), getattr(b, field)), field
 
 
+@pytest.mark.parametrize("kind", ["filleted_box_with_hole", "filleted_cylinder"])
+def test_part_far_from_origin_optimizes_like_at_origin(kind, tmp_path):
+    # The stage's collapse decisions must not depend on where the part sits: same
+    # triangles per face, deviation and normals 4 m out as at the origin
+    # (prep.kernel.optimize's canonical numbering, (u, v) tie-breaking and grid).
+    assert_far_meshes_like_origin(kind, tmp_path, optimize=True)
+
+
 def test_setting_reaches_the_mesher():
     from prep.config.settings import Settings
 
-    # Off by default for now: with it on, tests/test_tessellate.py's far-from-origin test
-    # meshes 1304 against 1334 triangles (filleted box) 4 m out and at the origin.
+    # Off by default for now: the stage costs more end-to-end time than issue 14 allows
+    # (bench/tradeoff.py on rim, body_panel, screw, wrenchnut: optimize 4.7 s of 18 s).
     assert Settings.from_options().mesh_settings(100.0).optimize is False
     assert Settings.from_options(optimize=True).mesh_settings(100.0).optimize is True

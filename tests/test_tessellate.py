@@ -262,12 +262,18 @@ def _far_part(kind):
 def test_part_far_from_origin_meshes_like_at_origin(kind, tmp_path):
     # Parts placed 4 m out in a car's frame lose float precision in careless code: the
     # mesh, its deviation and its normals must be those of the same part at the origin.
+    assert_far_meshes_like_origin(kind, tmp_path)
+
+
+def assert_far_meshes_like_origin(kind, tmp_path, **kw):
+    """The far-from-origin checks, with MeshSettings options `kw` (tests/test_optimize.py
+    runs them with the optimize stage on)."""
     shape = _far_part(kind)
     shift = np.array([4000.0, 4000.0, 4000.0])
     tol = 0.05
-    p0, r0 = mesh(step_proto(shape, tmp_path, "origin"), tol)
+    p0, r0 = mesh(step_proto(shape, tmp_path, "origin"), tol, **kw)
     far_proto = step_proto(shape.translate(tuple(shift)), tmp_path, "far")
-    p1, r1 = mesh(far_proto, tol)
+    p1, r1 = mesh(far_proto, tol, **kw)
     print(f"{kind}: origin {r0.triangles} tris max {r0.max_deviation_mm:.9g}; "
           f"far {r1.triangles} tris max {r1.max_deviation_mm:.9g}")
     assert r1.max_deviation_mm <= allowed(r1, tol)

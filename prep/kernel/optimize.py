@@ -169,6 +169,89 @@ def _local_positions(p: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray((np.round((p - centre) / step) * step).astype(np.float32))
 
 
+def _canonical_order(local: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(n,) the vertices sorted by their grid positions (`_local_positions`), then by (u, v)
+    (a seam's two copies of a node share the position): an order that does not depend on
+    the order BRepMesh numbered them in, which differs between a part and its translated
+    copy (the same nodes and triangles, numbered otherwise)."""
+    uvr = np.round(uv, 9)
+    return np.lexsort((uvr[:, 1], uvr[:, 0], local[:, 2], local[:, 1], local[:, 0]))
+
+
+def _canonical_tris(tris: np.ndarray) -> np.ndarray:
+    """(t, 3) the triangles with their smallest index first (orientation kept), sorted
+    row by row: meshoptimizer's result depends on the order of its index buffer."""
+    r = np.argmin(tris, axis=1)
+    cols = (r[:, None] + np.arange(3)[None, :]) % 3
+    t = np.take_along_axis(tris, cols, axis=1)
+    return t[np.lexsort((t[:, 2], t[:, 1], t[:, 0]))]
+
+
+# Two triangles whose four corners lie on one circle in (u, v), to this fraction of their
+# size to the fourth (the in-circle determinant's scale), are a tie for a Delaunay mesher:
+# BRepMesh breaks it by rounding, so on a face's regular (u, v) grid (a torus, a cylinder)
+# a part and its translated copy get other diagonals in a third of the cells.
+COCIRCULAR = 1e-7
+
+
+def _canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, passes: int = 8) -> np.ndarray:
+    """(t, 3) `tris` with the diagonal of every (u, v)-cocircular pair of triangles (a tie,
+    COCIRCULAR) chosen by `rank` (the lower pair of ranks), where the other diagonal keeps
+    both triangles' (u, v) orientation: the ties BRepMesh broke by rounding, broken the
+    same way wherever the part sits. Interior edges only: vertices and open edges stay."""
+    tris = tris.copy()
+    n = len(uv)
+    for _ in range(passes):
+        t = len(tris)
+        a_all, b_all, c_all = tris.ravel(), tris[:, [1, 2, 0]].ravel(), tris[:, [2, 0, 1]].ravel()
+        key = a_all * n + b_all
+        srt = np.argsort(key)
+        # Each interior edge once: its half-edge from the lower rank, matched to its twin.
+        half = np.flatnonzero(rank[a_all] < rank[b_all])
+        tw = key[srt][np.minimum(np.searchsorted(key[srt], b_all[half] * n + a_all[half]), len(key) - 1)]
+        ok = tw == b_all[half] * n + a_all[half]
+        half = half[ok]
+        twin = srt[np.searchsorted(key[srt], b_all[half] * n + a_all[half])]
+        a, b, c, d = a_all[half], b_all[half], c_all[half], c_all[twin]
+        lo, hi = np.minimum(rank[c], rank[d]), np.maximum(rank[c], rank[d])
+        want = (lo < rank[a]) | ((lo == rank[a]) & (hi < rank[b]))
+        want &= c != d
+        if not want.any():
+            break
+        half, twin, a, b, c, d = half[want], twin[want], a[want], b[want], c[want], d[want]
+        # (c, d) not already an edge.
+        ek = np.sort(np.stack([c, d], axis=1), axis=1)
+        have = np.isin(ek[:, 0] * n + ek[:, 1], np.minimum(a_all, b_all) * n + np.maximum(a_all, b_all))
+        # Cocircular in (u, v), relative to the pair's size.
+        pa, pb, pc = uv[a] - uv[d], uv[b] - uv[d], uv[c] - uv[d]
+        rows = np.stack([np.concatenate([q, (q * q).sum(axis=1, keepdims=True)], axis=1) for q in (pa, pb, pc)], axis=1)
+        det = np.linalg.det(rows)
+        size = np.maximum.reduce([(q * q).sum(axis=1) for q in (pa, pb, pc)])
+        tie = np.abs(det) <= COCIRCULAR * size * size
+        # The flipped pair (a, d, c), (d, b, c) keeps the orientation of (a, b, c).
+        def area(x, y, z):
+            u1, u2 = uv[y] - uv[x], uv[z] - uv[x]
+            return u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0]
+        s0 = np.sign(area(a, b, c))
+        keep = (np.sign(area(a, d, c)) == s0) & (np.sign(area(d, b, c)) == s0) & (s0 != 0)
+        keep &= np.sign(area(b, a, d)) == s0
+        sel = np.flatnonzero(tie & keep & ~have)
+        if len(sel) == 0:
+            break
+        t1, t2 = half[sel] // 3, twin[sel] // 3
+        # An independent set: per triangle, only its candidate of lowest (rank a, rank b).
+        prio = np.empty(len(sel), dtype=np.int64)
+        prio[np.lexsort((rank[b[sel]], rank[a[sel]]))] = np.arange(len(sel))
+        best = np.full(t, len(sel), dtype=np.int64)
+        np.minimum.at(best, t1, prio)
+        np.minimum.at(best, t2, prio)
+        go = (best[t1] == prio) & (best[t2] == prio)
+        s = sel[go]
+        tris[t1[go]] = np.stack([a[s], d[s], c[s]], axis=1)
+        tris[t2[go]] = np.stack([d[s], b[s], c[s]], axis=1)
+    return tris
+
+
 def _samples(fm: _FaceMesh, tris: np.ndarray, edges: np.ndarray):
     """Points (s, 3) mm and (u, v) guesses (s, 2): centroids, edge midpoints (in the order
     `measure` fills cent_err and edge_err), then the interior points."""
@@ -179,6 +262,69 @@ def _samples(fm: _FaceMesh, tris: np.ndarray, edges: np.ndarray):
         pts.append(np.einsum("k,tkj->tj", w, p[tris]))
         uvs.append(np.einsum("k,tkj->tj", w, uv[tris]))
     return np.concatenate(pts), np.concatenate(uvs)
+
+
+class _Measured:
+    """The samples measured so far on one face, keyed by the triangle's (sorted corner
+    triple) and the edge's (sorted pair) vertices, so that a repair round measures only
+    the triangles and edges it has not seen: a triangle kept from the original mesh keeps
+    the deviation `measure` gave it (its interior points are not needed: the stage leaves
+    it as the guarantee accepted it), and one the previous round made keeps its samples.
+    Sorted int64 keys with their values, merged as rounds add to them."""
+
+    def __init__(self, n: int, fm: _FaceMesh):
+        self.n = n
+        self.tk, self.tc, self.ti = self._tkey(fm.tris), fm.cent_err.astype(float), np.full(len(fm.tris), -np.inf)
+        self.ek, self.ed = self._ekey(fm.edges), fm.edge_err.astype(float)
+        self._sort()
+
+    def _tkey(self, tris):
+        s = np.sort(tris, axis=1)
+        return (s[:, 0] * self.n + s[:, 1]) * self.n + s[:, 2]
+
+    def _ekey(self, edges):
+        return np.minimum(edges[:, 0], edges[:, 1]) * self.n + np.maximum(edges[:, 0], edges[:, 1])
+
+    def _sort(self):
+        o = np.argsort(self.tk, kind="stable")
+        self.tk, self.tc, self.ti = self.tk[o], self.tc[o], self.ti[o]
+        o = np.argsort(self.ek, kind="stable")
+        self.ek, self.ed = self.ek[o], self.ed[o]
+
+    @staticmethod
+    def _find(keys, q):
+        i = np.minimum(np.searchsorted(keys, q), max(len(keys) - 1, 0))
+        hit = (keys[i] == q) if len(keys) else np.zeros(len(q), dtype=bool)
+        return hit, i
+
+    def lookup(self, face, fm: _FaceMesh, tris, edges):
+        """(centroid (t,), interior max (t,), midpoint (e,)) deviations for `tris` and
+        `edges`, measuring (`distances`) those not seen yet; None without a surface."""
+        tk, ek = self._tkey(tris), self._ekey(edges)
+        th, ti = self._find(self.tk, tk)
+        eh, ei = self._find(self.ek, ek)
+        new_t, new_e = np.flatnonzero(~th), np.flatnonzero(~eh)
+        # A triangle twice in one candidate cannot be (the open-edge check ran first),
+        # but an edge key may repeat nowhere either: unique_edges gave them.
+        if len(new_t) or len(new_e):
+            pts, uvs = _samples(fm, tris[new_t], edges[new_e])
+            d = distances(face, pts, uvs)
+            if d is None:
+                return None
+            a, b = len(new_t), len(new_e)
+            cent, mid = d[:a], d[a:a + b]
+            inner = d[a + b:].reshape(len(_INTERIOR), a)
+            # NaN (a failed projection) must fail the check: max keeps it.
+            inner = np.where(np.isfinite(inner), inner, np.inf).max(axis=0, initial=-np.inf)
+            self.tk = np.concatenate([self.tk, tk[new_t]])
+            self.tc = np.concatenate([self.tc, cent])
+            self.ti = np.concatenate([self.ti, inner])
+            self.ek = np.concatenate([self.ek, ek[new_e]])
+            self.ed = np.concatenate([self.ed, mid])
+            self._sort()
+            _, ti = self._find(self.tk, tk)
+            _, ei = self._find(self.ek, ek)
+        return self.tc[ti], self.ti[ti], self.ed[ei]
 
 
 def _covered(uv: np.ndarray, tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
@@ -206,8 +352,14 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     changes its samples and angles in the last bits; a face at its limit would then fail
     on its own unchanged triangles, and a part moved far from the origin would simplify
     otherwise than at it (tests/test_tessellate.py's translation test). So the checks
-    allow that rounding: deviation by 1e-9 of the coordinates' size (never past
-    `ceiling_mm`), angles by 1e-9 degree.
+    allow that rounding: deviation by 1e-9 of the face's size plus a few ulps of its
+    coordinates (never past `ceiling_mm`), angles by 1e-9 degree. Where the part sits
+    does not change meshoptimizer's input either: the face is renumbered canonically,
+    its (u, v) Delaunay ties re-broken by that numbering, its positions put on a grid
+    relative to its own centre.
+
+    Cost: samples are measured once per triangle and edge (`_Measured`): the original
+    triangles keep `measure`'s values, and a repair round measures only what it made new.
 
     Repair: meshoptimizer's quadric error is a distance at the vertices, to the original
     facets; the chord error peaks inside the new, larger triangles (measured on rim.step's
@@ -219,6 +371,8 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     n = len(fm.positions)
     if len(tris) < 4 or len(fm.cent_err) != len(tris):
         return fm, 0
+    if n >= 2 ** 20:
+        return fm, 0  # the sample keys (`_Measured`) would overflow int64
     lock = locked_vertices(tris, n)
     if lock.all():
         return fm, 0
@@ -226,6 +380,14 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     if nm_before:
         return fm, 0
     p, nor, uv = fm.positions, fm.normals, fm.uv
+    local = _local_positions(p)
+    # meshoptimizer sees the face in a canonical numbering (`_canonical_order`): `order`
+    # maps it to fm's, `rank` back; and with its (u, v) ties broken by that numbering
+    # (`_canonical_diagonals`). Together: the same input wherever the part sits.
+    order = _canonical_order(local, uv)
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    tris = _canonical_diagonals(uv, tris, rank)
     if not (_facing(p, nor, tris) > 0).all():
         return fm, 0  # a fold or pole fan already there: nothing to compare against
     uv_sign0 = _uv_sign(uv, tris)
@@ -233,14 +395,20 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris).min())) - 1e-9
     spread = max(SPREAD_FACTOR * angle_deg, float(_normal_spread_deg(nor, tris).max())) + 1e-9
     ceiling = limit_mm if ceiling_mm is None else max(ceiling_mm, limit_mm)
-    bound = min(limit_mm + 1e-9 * max(1.0, float(np.abs(p).max())), ceiling)
-    local = _local_positions(p)
+    # Rounding allowance: of the face's size, not of its distance to the origin (which
+    # would let a translated copy accept what the original rejects), plus a few ulps of
+    # its coordinates.
+    extent = float((p.max(axis=0) - p.min(axis=0)).max())
+    bound = min(limit_mm + 1e-9 * max(1.0, extent) + 8 * np.finfo(float).eps * float(np.abs(p).max()), ceiling)
+    local_c = np.ascontiguousarray(local[order])
+    tris_c = _canonical_tris(rank[tris])
     used0 = np.unique(tris)
     e0, _ = unique_edges(tris)
     ring = np.concatenate([e0, e0[:, ::-1]])  # (2e, 2) directed original edges
     lock = lock.copy()
+    measured = _Measured(n, fm)
     for _ in range(REPAIR_ROUNDS):
-        cand = _simplify(local, tris, lock, OPTIMIZE_FRACTION * limit_mm)
+        cand = order[_simplify(local_c, tris_c, lock[order], OPTIMIZE_FRACTION * limit_mm)]
         if len(cand) >= len(tris) or len(cand) == 0:
             return fm, 0
         keys, nm = _open_edges(cand, n)
@@ -255,19 +423,19 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
         if max_edge_mm:
             long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
             bad |= long[tri_edge].any(axis=1)
-        pts, uvs = _samples(fm, cand, edges)
-        d = distances(face, pts, uvs)
-        if d is None:
+        got = measured.lookup(face, fm, cand, edges)
+        if got is None:
             return fm, 0
-        t, e = len(cand), len(edges)
-        over = ~(np.isfinite(d) & (d <= bound))
-        bad |= over[:t] | over[t + e:].reshape(len(_INTERIOR), t).any(axis=0) | over[t:t + e][tri_edge].any(axis=1)
+        cent, inner, mid = got
+        t = len(cand)
+        ok = lambda x: np.isfinite(x) & (x <= bound)  # noqa: E731
+        bad |= ~ok(cent) | (inner > bound) | (~ok(mid))[tri_edge].any(axis=1)
         if not bad.any():
             used = np.unique(cand)
             remap = np.full(n, -1, dtype=np.int64)
             remap[used] = np.arange(len(used))
             out = _FaceMesh(p[used], nor[used], uv[used], remap[cand], fm.fingerprint,
-                            cent_err=d[:t], edges=remap[edges], edge_err=d[t:t + e])
+                            cent_err=cent, edges=remap[edges], edge_err=mid)
             return out, len(tris) - t
         removed = np.zeros(n, dtype=bool)
         removed[used0] = True
