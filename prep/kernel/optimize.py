@@ -85,10 +85,11 @@ def face_limit(target_mm: float, face_error_mm: float) -> float | None:
     return max((1.0 - OPTIMIZE_RESERVE) * target_mm, face_error_mm)
 
 
-def locked_vertices(tris: np.ndarray, n: int) -> np.ndarray:
+def locked_vertices(tris: np.ndarray, n: int, unique=None) -> np.ndarray:
     """(n,) bool: vertices on an edge used by one triangle (B-rep edges, seams, poles) or
-    by more than two (left as they are), and vertices no triangle uses."""
-    edges, tri_edge = unique_edges(tris)
+    by more than two (left as they are), and vertices no triangle uses. `unique`: the
+    triangles' `unique_edges`, where the caller has it."""
+    edges, tri_edge = unique_edges(tris) if unique is None else unique
     use = np.bincount(tri_edge.ravel(), minlength=len(edges))
     lock = np.ones(n, dtype=bool)
     lock[np.unique(tris)] = False
@@ -96,10 +97,10 @@ def locked_vertices(tris: np.ndarray, n: int) -> np.ndarray:
     return lock
 
 
-def _open_edges(tris: np.ndarray, n: int) -> tuple[np.ndarray, bool]:
+def _open_edges(tris: np.ndarray, n: int, unique=None) -> tuple[np.ndarray, bool]:
     """(sorted open-edge keys, whether some edge is used by more than two triangles), for
-    triangles over n vertices."""
-    edges, tri_edge = unique_edges(tris)
+    triangles over n vertices; `unique`: their `unique_edges`, where the caller has it."""
+    edges, tri_edge = unique_edges(tris) if unique is None else unique
     use = np.bincount(tri_edge.ravel(), minlength=len(edges))
     keys = edges[use == 1, 0] * n + edges[use == 1, 1]
     return np.sort(keys), bool((use > 2).any())
@@ -108,21 +109,25 @@ def _open_edges(tris: np.ndarray, n: int) -> tuple[np.ndarray, bool]:
 def min_angles_deg(p: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """(t,) smallest interior angle of each triangle, degrees (0 for a degenerate one)."""
     a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
-    out = np.full(len(tris), 180.0)
-    for x, y, z in ((a, b, c), (b, c, a), (c, a, b)):
-        u, v = y - x, z - x
-        nu, nv = np.linalg.norm(u, axis=1), np.linalg.norm(v, axis=1)
+    # Each side and its length once: the angle at a is between b - a and c - a = -(a - c).
+    e = (b - a, c - b, a - c)
+    ln = [np.sqrt(np.einsum("ij,ij->i", x, x)) for x in e]
+    cmax = np.full(len(tris), -1.0)
+    for i, j in ((0, 2), (1, 0), (2, 1)):
         with np.errstate(invalid="ignore", divide="ignore"):
-            cos = np.einsum("ij,ij->i", u, v) / (nu * nv)
-        ang = np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0)))
-        out = np.minimum(out, ang)
-    return out
+            cos = -np.einsum("ij,ij->i", e[i], e[j]) / (ln[i] * ln[j])
+        cmax = np.maximum(cmax, np.clip(np.nan_to_num(cos, nan=1.0), -1.0, 1.0))
+    # arccos falls as cos grows: the smallest angle is at the largest cosine.
+    return np.degrees(np.arccos(cmax))
 
 
 def _facing(p, nor, tris) -> np.ndarray:
     """(t,) dot of each triangle's geometric normal (unnormalised) with its corners'
     summed exact normals: > 0 where it faces the way the surface does."""
-    g = np.cross(p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]])
+    u, v = p[tris[:, 1]] - p[tris[:, 0]], p[tris[:, 2]] - p[tris[:, 0]]
+    g = np.stack([u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1],
+                  u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2],
+                  u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]], axis=1)  # np.cross, without its overhead
     return np.einsum("ij,ij->i", g, nor[tris].sum(axis=1))
 
 
@@ -219,23 +224,28 @@ def _canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, pas
         if not want.any():
             break
         half, twin, a, b, c, d = half[want], twin[want], a[want], b[want], c[want], d[want]
-        # (c, d) not already an edge.
-        ek = np.sort(np.stack([c, d], axis=1), axis=1)
-        have = np.isin(ek[:, 0] * n + ek[:, 1], np.minimum(a_all, b_all) * n + np.maximum(a_all, b_all))
         # Cocircular in (u, v), relative to the pair's size.
         pa, pb, pc = uv[a] - uv[d], uv[b] - uv[d], uv[c] - uv[d]
         rows = np.stack([np.concatenate([q, (q * q).sum(axis=1, keepdims=True)], axis=1) for q in (pa, pb, pc)], axis=1)
         det = np.linalg.det(rows)
         size = np.maximum.reduce([(q * q).sum(axis=1) for q in (pa, pb, pc)])
-        tie = np.abs(det) <= COCIRCULAR * size * size
+        # The ties only (few) go on to the other tests.
+        tt = np.flatnonzero(np.abs(det) <= COCIRCULAR * size * size)
+        ta, tb, tc, td = a[tt], b[tt], c[tt], d[tt]
+        # (c, d) not already an edge: looked up in the sorted directed keys, both ways
+        # round (as np.isin on undirected keys, without its sort).
+        sk = key[srt]
+        def present(q):
+            return sk[np.minimum(np.searchsorted(sk, q), len(sk) - 1)] == q
+        have = present(tc * n + td) | present(td * n + tc)
         # The flipped pair (a, d, c), (d, b, c) keeps the orientation of (a, b, c).
         def area(x, y, z):
             u1, u2 = uv[y] - uv[x], uv[z] - uv[x]
             return u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0]
-        s0 = np.sign(area(a, b, c))
-        keep = (np.sign(area(a, d, c)) == s0) & (np.sign(area(d, b, c)) == s0) & (s0 != 0)
-        keep &= np.sign(area(b, a, d)) == s0
-        sel = np.flatnonzero(tie & keep & ~have)
+        s0 = np.sign(area(ta, tb, tc))
+        keep = (np.sign(area(ta, td, tc)) == s0) & (np.sign(area(td, tb, tc)) == s0) & (s0 != 0)
+        keep &= np.sign(area(tb, ta, td)) == s0
+        sel = tt[keep & ~have]
         if len(sel) == 0:
             break
         t1, t2 = half[sel] // 3, twin[sel] // 3
@@ -330,14 +340,40 @@ class _Measured:
 def _covered(uv: np.ndarray, tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(k,) bool: which (u, v) points (k, 2) lie in the (u, v) bounding box of some triangle
     of `tris`, widened by a tenth of its size (a removed vertex near a bad triangle's edge
-    belongs to it as well)."""
+    belongs to it as well).
+
+    Cost: the points are sorted along the axis they spread most on; each box takes the run
+    of points within its extent there (searchsorted) and tests only those on the other
+    axis: the same answer as every point against every box, without the (t, k) product."""
+    out = np.zeros(len(pts), dtype=bool)
+    if len(pts) == 0 or len(tris) == 0:
+        return out
     lo, hi = uv[tris].min(axis=1), uv[tris].max(axis=1)
     pad = 0.1 * (hi - lo)
     lo, hi = lo - pad, hi + pad
-    out = np.zeros(len(pts), dtype=bool)
-    for s in range(0, len(tris), 256):  # (256, k) at a time
-        inside = ((pts[None, :, :] >= lo[s:s + 256, None, :]) & (pts[None, :, :] <= hi[s:s + 256, None, :])).all(axis=2)
-        out |= inside.any(axis=0)
+    ax = int(np.argmax(np.ptp(pts, axis=0)))
+    other = 1 - ax
+    srt = np.argsort(pts[:, ax], kind="stable")
+    key = pts[srt, ax]
+    start = np.searchsorted(key, lo[:, ax], side="left")
+    stop = np.searchsorted(key, hi[:, ax], side="right")
+    size = np.maximum(stop - start, 0)
+    # Boxes in chunks of about a million (box, point) pairs.
+    ends = np.cumsum(size)
+    first = 0
+    while first < len(tris):
+        last = int(np.searchsorted(ends, (ends[first - 1] if first else 0) + 1_000_000, side="right"))
+        last = max(last, first + 1)
+        sz = size[first:last]
+        total = int(sz.sum())
+        if total:
+            box = np.repeat(np.arange(first, last), sz)
+            offs = np.arange(total) - np.repeat(np.cumsum(sz) - sz, sz)
+            j = srt[start[box] + offs]
+            q = pts[j, other]
+            inside = (q >= lo[box, other]) & (q <= hi[box, other])
+            out[j[inside]] = True
+        first = last
     return out
 
 
@@ -373,10 +409,11 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
         return fm, 0
     if n >= 2 ** 20:
         return fm, 0  # the sample keys (`_Measured`) would overflow int64
-    lock = locked_vertices(tris, n)
+    unique0 = unique_edges(tris)
+    lock = locked_vertices(tris, n, unique0)
     if lock.all():
         return fm, 0
-    open_before, nm_before = _open_edges(tris, n)
+    open_before, nm_before = _open_edges(tris, n, unique0)
     if nm_before:
         return fm, 0
     p, nor, uv = fm.positions, fm.normals, fm.uv
@@ -411,7 +448,8 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
         cand = order[_simplify(local_c, tris_c, lock[order], OPTIMIZE_FRACTION * limit_mm)]
         if len(cand) >= len(tris) or len(cand) == 0:
             return fm, 0
-        keys, nm = _open_edges(cand, n)
+        edges, tri_edge = unique_edges(cand)
+        keys, nm = _open_edges(cand, n, (edges, tri_edge))
         if nm or not np.array_equal(keys, open_before):
             return fm, 0  # the locks should make this impossible: do not mend, keep
         bad = ~(_facing(p, nor, cand) > 0)
@@ -419,7 +457,6 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
             bad |= _uv_sign(uv, cand) != uv_sign0[0]
         bad |= min_angles_deg(p, cand) < min_angle
         bad |= _normal_spread_deg(nor, cand) > spread
-        edges, tri_edge = unique_edges(cand)
         if max_edge_mm:
             long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
             bad |= long[tri_edge].any(axis=1)
