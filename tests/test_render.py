@@ -144,12 +144,10 @@ def test_sphere_matches_reference(ctx, model):
     assert err <= TOL
 
 
-@pytest.mark.parametrize("model", ["ndf", "paint"])
-@pytest.mark.parametrize("tilt", [0.0, 45.0, 75.0])
-def test_plane_at_known_angles_matches_reference(ctx, model, tilt):
-    """A plane tilted away from the viewer by 0, 45 and 75 degrees, light near the mirror
-    direction, so the NDF lobe and the Blinn/flake terms are on screen."""
-    mat = ndf_material() if model == "ndf" else paint_material()
+def plane_view(tilt: float):
+    """(camera, lights) for a plane tilted by `tilt` degrees: the camera above it, a
+    directional light near the mirror direction (the specular lobe on screen) and a point
+    light."""
     cam = look((0.0, -0.3, 3.0), up=(0, 1, 0), fov=50.0)
     a = math.radians(tilt)
     n = np.array([0.0, -math.sin(a), math.cos(a)])
@@ -157,6 +155,16 @@ def test_plane_at_known_angles_matches_reference(ctx, model, tilt):
     mirror = 2 * (n @ v) * n - v
     lights = [Light("directional", tuple(mirror + [0.05, 0.02, 0.0]), (1.5, 1.5, 1.5)),
               Light("point", (0.5, 0.5, 1.0), (1.0, 1.0, 1.0))]
+    return cam, lights
+
+
+@pytest.mark.parametrize("model", ["ndf", "paint"])
+@pytest.mark.parametrize("tilt", [0.0, 45.0, 75.0])
+def test_plane_at_known_angles_matches_reference(ctx, model, tilt):
+    """A plane tilted away from the viewer by 0, 45 and 75 degrees, light near the mirror
+    direction, so the NDF lobe and the Blinn/flake terms are on screen."""
+    mat = ndf_material() if model == "ndf" else paint_material()
+    cam, lights = plane_view(tilt)
     frame = render_debug(ctx, mat, plane(tilt), cam, lights)
     mask, rad = reference_pixels(frame, mat, cam, lights)
     assert mask.sum() > 200

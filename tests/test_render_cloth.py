@@ -21,7 +21,7 @@ import textwrap
 import numpy as np
 import pytest
 from conftest import SAMPLES, assert_valid, read_glb
-from test_render import LIGHTS, TOL, compare, ctx, look, plane, render_debug, sphere, sweep_non_finite  # noqa: F401
+from test_render import LIGHTS, TOL, compare, ctx, look, plane, plane_view, render_debug, sphere, sweep_non_finite  # noqa: F401
 
 from prep.config.settings import Settings
 from prep.config.yaml_file import load_job
@@ -89,13 +89,7 @@ def test_plane_at_known_angles_matches_reference(ctx, kind, tilt):
     """A plane tilted away from the viewer by 0, 45 and 75 degrees (the last one a grazing
     view: the sheen's side), light near the mirror direction plus a point light."""
     mat = cloth_material(kind)
-    cam = look((0.0, -0.3, 3.0), up=(0, 1, 0), fov=50.0)
-    a = math.radians(tilt)
-    n = np.array([0.0, -math.sin(a), math.cos(a)])
-    v = cam.eye / np.linalg.norm(cam.eye)
-    mirror = 2 * (n @ v) * n - v
-    lights = [Light("directional", tuple(mirror + [0.05, 0.02, 0.0]), (1.5, 1.5, 1.5)),
-              Light("point", (0.5, 0.5, 1.0), (1.0, 1.0, 1.0))]
+    cam, lights = plane_view(tilt)
     frame = render_debug(ctx, mat, plane(tilt), cam, lights, env_radiance=ENV)
     mask, rad = reference_pixels(frame, mat, cam, lights)
     assert mask.sum() > 200

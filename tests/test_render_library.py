@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pytest
 from conftest import assert_valid, read_glb
-from test_render import LIGHTS, TOL, _write_glb, compare, look, plane, sphere, sweep_non_finite
+from test_render import LIGHTS, TOL, _write_glb, compare, look, plane, plane_view, sphere, sweep_non_finite
 
 from prep.render import reference as ref
 from prep.render.environment import constant, face_directions
@@ -166,13 +166,7 @@ def test_plane_at_known_angles_matches_reference(ctx, model, tilt):
     """A plane tilted away from the viewer by 0, 45 and 75 degrees, a light near the mirror
     direction (the GGX highlight on screen) and a point light."""
     mat = MATERIALS[model](roughness=0.25) if model != "lamp" else lamp_material()
-    cam = look((0.0, -0.3, 3.0), up=(0, 1, 0), fov=50.0)
-    a = math.radians(tilt)
-    n = np.array([0.0, -math.sin(a), math.cos(a)])
-    v = cam.eye / np.linalg.norm(cam.eye)
-    mirror = 2 * (n @ v) * n - v
-    lights = [Light("directional", tuple(mirror + [0.05, 0.02, 0.0]), (1.5, 1.5, 1.5)),
-              Light("point", (0.5, 0.5, 1.0), (1.0, 1.0, 1.0))]
+    cam, lights = plane_view(tilt)
     frame = render(ctx, [mat], [dict(plane(tilt), material=0)], cam, lights)
     mask, display = frame_reference(frame, mat, cam, lights)
     assert mask.sum() > 200
