@@ -132,16 +132,23 @@ def test_sphere_matches_reference(ctx, model):
     """Every covered pixel of a lit sphere, both shaders, against the numpy reference:
     highlights, the N.L terminator, silhouettes (N.V -> 0) all included."""
     mat = ndf_material() if model == "ndf" else paint_material()
+    assert sphere_error(ctx, mat, reference_pixels, model) <= TOL
+
+
+def sphere_error(ctx, mat, reference, label, **render_kw) -> float:
+    """Max tone-mapped error over the covered pixels of the lit test sphere against
+    `reference(frame, mat, cam, lights)` ((mask, radiance), as reference_pixels); printed
+    with the float framebuffer's error, before the 8-bit quantisation (which alone is up to
+    0.5/255)."""
     cam = look((0.4, -3.2, 1.2))
-    frame = render_debug(ctx, mat, sphere(), cam, LIGHTS)
-    mask, rad = reference_pixels(frame, mat, cam, LIGHTS)
+    frame = render_debug(ctx, mat, sphere(), cam, LIGHTS, **render_kw)
+    mask, rad = reference(frame, mat, cam, LIGHTS)
     assert mask.sum() > 0.3 * mask.size
     err = compare(frame, mask, rad)
-    # Before the 8-bit output quantisation (which alone is up to 0.5/255):
     float_err = np.abs(ref.tonemap(frame.linear[..., :3][mask]) - ref.tonemap(rad)).max()
-    print(f"{model} sphere: max error {err * 255:.2f}/255 over {mask.sum()} pixels "
+    print(f"{label} sphere: max error {err * 255:.2f}/255 over {mask.sum()} pixels "
           f"(float framebuffer: {float_err * 255:.4f}/255)")
-    assert err <= TOL
+    return err
 
 
 def plane_view(tilt: float):

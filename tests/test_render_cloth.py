@@ -21,7 +21,7 @@ import textwrap
 import numpy as np
 import pytest
 from conftest import SAMPLES, assert_valid, read_glb
-from test_render import LIGHTS, TOL, compare, ctx, look, plane, plane_view, render_debug, sphere, sweep_non_finite  # noqa: F401
+from test_render import LIGHTS, TOL, compare, ctx, look, plane, plane_view, render_debug, sphere, sphere_error, sweep_non_finite  # noqa: F401
 
 from prep.config.settings import Settings
 from prep.config.yaml_file import load_job
@@ -71,16 +71,7 @@ def reference_pixels(frame, mat, cam, lights, env=ENV):
 def test_sphere_matches_reference(ctx, kind):
     """Every covered pixel of a lit sphere against the numpy reference: the normal map, the
     highlights, the terminator, the sheen at the silhouette (N.V -> 0) all included."""
-    mat = cloth_material(kind)
-    cam = look((0.4, -3.2, 1.2))
-    frame = render_debug(ctx, mat, sphere(), cam, LIGHTS, env_radiance=ENV)
-    mask, rad = reference_pixels(frame, mat, cam, LIGHTS)
-    assert mask.sum() > 0.3 * mask.size
-    err = compare(frame, mask, rad)
-    float_err = np.abs(ref.tonemap(frame.linear[..., :3][mask]) - ref.tonemap(rad)).max()
-    print(f"{kind} sphere: max error {err * 255:.2f}/255 over {mask.sum()} pixels "
-          f"(float framebuffer: {float_err * 255:.4f}/255)")
-    assert err <= TOL
+    assert sphere_error(ctx, cloth_material(kind), reference_pixels, kind, env_radiance=ENV) <= TOL
 
 
 @pytest.mark.parametrize("kind", ["leather", "fabric"])

@@ -332,10 +332,9 @@ class Renderer:
         instanced stereo, PREP_STEREO defined in both stages), compiled on first use."""
         if key in self.programs:
             return self.programs[key]
-        base, _, variant = key.partition(STEREO)
-        assert variant == "" and key.endswith(STEREO) and base in self.sources, key
+        assert key.endswith(STEREO) and key[:-len(STEREO)] in self.sources, key
         v, f = (src.replace("#version 330 core\n", "#version 330 core\n#define PREP_STEREO\n", 1)
-                for src in self.sources[base])
+                for src in self.sources[key[:-len(STEREO)]])
         try:
             self.programs[key] = self.ctx.program(vertex_shader=v, fragment_shader=f)
         except self.moderngl.Error as e:
@@ -566,9 +565,11 @@ class Renderer:
         if stereo and w % 2:
             raise PrepError(f"a stereo frame needs an even target width (two eyes side by side), got {w}")
         assert stereo_passes in (1, 2), stereo_passes
-        selected = self.visible_ranges(gpu, camera, batched=batched, cull=cull, lod=lod)
+        eyes = camera.eyes if stereo else (camera,)
+        levels = lod_levels(gpu.scene, eyes, self.eye_aspect(camera)) if lod else None
+        selected = self.visible_ranges(gpu, camera, batched=batched, cull=cull, levels=levels)
         # Before the camera's passes; the diffuse override reads no shadow.
-        self._shadow_pass(gpu, camera, lights, enabled=shader is None, batched=batched, lod=lod)
+        self._shadow_pass(gpu, camera, lights, enabled=shader is None, batched=batched, levels=levels)
         self.scene_fbo.use()
         ctx.viewport = (0, 0, w, h)
         self.scene_fbo.depth_mask = True
@@ -640,16 +641,18 @@ class Renderer:
         return (w / 2 if isinstance(camera, Stereo) or self._half_width else w) / h
 
     def visible_ranges(self, gpu: GpuScene, camera, *, batched: bool = True, cull: bool = True,
-                       lod: bool = True) -> list[list[tuple[int, int]]]:
+                       lod: bool = True, levels: np.ndarray | None = None) -> list[list[tuple[int, int]]]:
         """Per batch, the (first index, index count) ranges to draw from `camera` (a Camera or
-        a Stereo pair): the parts of the selected level of detail (`lod_levels`; level 0 of
-        every group with lod=False) whose world box meets some eye's frustum (every part with
-        cull=False). batched=True merges neighbouring parts into one range (one draw call for
-        a batch whose parts are all drawn), else one range per part."""
+        a Stereo pair): the parts of the selected level of detail (`lod_levels`, or `levels`
+        where the caller has them; level 0 of every group with lod=False and no levels) whose
+        world box meets some eye's frustum (every part with cull=False). batched=True merges
+        neighbouring parts into one range (one draw call for a batch whose parts are all
+        drawn), else one range per part."""
         eyes = camera.eyes if isinstance(camera, Stereo) else (camera,)
         aspect = self.eye_aspect(camera)
         scene = gpu.scene
-        levels = lod_levels(scene, eyes, aspect) if lod else None
+        if levels is None and lod:
+            levels = lod_levels(scene, eyes, aspect)
         planes = [frustum_planes(e.view_projection(aspect)) for e in eyes] if cull else []
         out = []
         for i, b in enumerate(scene.batches):
@@ -736,7 +739,7 @@ class Renderer:
         self.shadow_fbo = self.shadow_map = self._shadow_dummy = None
 
     def _shadow_pass(self, gpu: GpuScene, camera, lights: list, *, enabled: bool = True, batched: bool = True,
-                     lod: bool = True) -> None:
+                     levels: np.ndarray | None = None) -> None:
         """The scene's depth from the shadow-casting light (`lights.shadow_caster`) into the
         shadow map, bound to its unit for the passes that follow; nothing where no light casts,
         shadows are off or `enabled` is False (then u_shadow_light = -1: all lit).
@@ -744,7 +747,7 @@ class Renderer:
         The light's orthographic box is fitted to the corners of the parts' world boxes
         (`shadowmap.fit`). Every part is drawn, none culled by the camera's frustum (what the
         camera cannot see still casts into its view), at the level of detail the camera draws
-        (`visible_ranges` with cull=False): the surfaces in the map are the ones shaded, or a
+        (draw's `levels`, level 0 where None; `visible_ranges` with cull=False): the surfaces in the map are the ones shaded, or a
         coarser level would shadow the finer one it covers. The camera enters only through
         that choice, never the light's matrices."""
         i = lightmod.shadow_caster(lights)
@@ -758,7 +761,7 @@ class Renderer:
             self.shadow_map = self._depth_texture((s, s))
             self.shadow_fbo = ctx.framebuffer(depth_attachment=self.shadow_map)
         fr = shadowmap.fit(lights[i].direction_to_light(), shadowmap.scene_points(gpu.scene), s)
-        ranges = self.visible_ranges(gpu, camera, batched=batched, cull=False, lod=lod)
+        ranges = self.visible_ranges(gpu, camera, batched=batched, cull=False, lod=levels is not None, levels=levels)
         self.shadow_fbo.use()
         ctx.viewport = (0, 0, s, s)
         self.shadow_fbo.depth_mask = True

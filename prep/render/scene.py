@@ -298,6 +298,11 @@ def _rgb(a: np.ndarray | None) -> np.ndarray | None:
     return np.repeat(a[..., :1], 3, axis=-1) if a.shape[-1] < 3 else a[..., :3]
 
 
+def _base_color_factor(pbr: dict) -> tuple:
+    """pbrMetallicRoughness.baseColorFactor as 4 floats, glTF's (1, 1, 1, 1) where absent."""
+    return tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1)))
+
+
 def _vec3(v, default):
     v = default if v is None else v
     return tuple(float(x) for x in v)[:3]
@@ -394,7 +399,7 @@ def _material(g: Gltf, i: int, m: dict, images: dict) -> Material:
         return library
     aniso = ext.get(codes.KHR_MATERIALS_ANISOTROPY, {})
     cc = ext.get(codes.KHR_MATERIALS_CLEARCOAT, {})
-    return Material(model="pbr", base_color_factor=tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1))),
+    return Material(model="pbr", base_color_factor=_base_color_factor(pbr),
                     base_tex=bt, metallic=float(pbr.get("metallicFactor", 1.0)),
                     roughness=float(pbr.get("roughnessFactor", 1.0)),
                     anisotropy=float(aniso.get("anisotropyStrength", 0.0)),
@@ -457,7 +462,7 @@ def _library_material(g: Gltf, m: dict, base_tex, images: dict, common: dict) ->
     if model == "lamp" and tex is not None:
         emissive_tex = _srgb_to_linear(_rgb(_image(g, tex, images))).astype(np.float32)
     return Material(
-        model=model, base_color_factor=tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1))),
+        model=model, base_color_factor=_base_color_factor(pbr),
         base_tex=base_tex if model != "chrome" else None,
         metallic=float(pbr.get("metallicFactor", 1.0)), roughness=float(pbr.get("roughnessFactor", 1.0)),
         ior=max(float(ext.get(codes.KHR_MATERIALS_IOR, {}).get("ior", codes.IOR_DEFAULT)), 1.0),
@@ -508,7 +513,7 @@ def _cloth_material(g: Gltf, m: dict, images: dict, common: dict) -> Material:
     tiling = normal.get("extensions", {}).get(codes.KHR_TEXTURE_TRANSFORM, {}).get("scale", (1.0, 1.0))
     sheen = m.get("extensions", {}).get(codes.KHR_MATERIALS_SHEEN, {})
     return Material(
-        model="cloth", base_color_factor=tuple(float(x) for x in pbr.get("baseColorFactor", (1, 1, 1, 1))),
+        model="cloth", base_color_factor=_base_color_factor(pbr),
         roughness=float(pbr.get("roughnessFactor", 1.0)),
         normal_map=None if normal.get("index") is None else _rgb(_image(g, normal["index"], images)).astype(np.float32),
         normal_tiling=(float(tiling[0]), float(tiling[1])),
