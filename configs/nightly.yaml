@@ -19,9 +19,6 @@ profiles:
     chord_tolerance_mm: 0.02
     angle_deg: 10
     compress: meshopt
-    # What leaves the house is drawn many times: thinning each face's mesh to what its exact
-    # surface needs (same tolerance, about 25% fewer triangles) is worth its meshing time here.
-    optimize: true
     # A profile's overrides replace the top-level list. Without this, the rim's 0.05 mm
     # below would be looser than final's 0.02 mm: highlights on a rim are the first thing
     # reviewers notice, so rims stay tighter than the rest in every profile.

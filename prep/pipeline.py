@@ -390,6 +390,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
     materials: tuple = ()
     t_mesh, t_measure, t_weld, t_uv, t_lod = mesh_seconds, 0.0, 0.0, uv_seconds, 0.0
     t_optimize = 0.0
+    t_ideal = 0.0
     for m in meshed:
         index, materials = material_index(m.presets, materials)
         parts.append(dataclasses.replace(m.part, face_material=index))
@@ -427,6 +428,7 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
         t_mesh += m.mesh.seconds_mesh
         t_measure += m.mesh.seconds_measure + m.healing.remeasure_seconds
         t_optimize += m.mesh.seconds_optimize
+        t_ideal += m.mesh.seconds_ideal
         t_weld += m.healing.weld_seconds
         t_uv += m.uv.seconds
         records.append(rec)
@@ -453,13 +455,13 @@ def assemble_scene(read: ReadModel, settings, meshed: list[MeshedPrototype], *, 
                   deviation_attribute=settings.delivery.deviation_attribute,
                   gpu_instancing_min=gpu_instancing_min, **delivery_fields(settings))
     stages = StageSeconds(read=read.seconds, sew=sew_seconds, mesh=t_mesh, measure=t_measure, weld=t_weld,
-                          uv=t_uv, lod=t_lod, scene=t_scene, optimize=t_optimize)
+                          uv=t_uv, lod=t_lod, scene=t_scene, optimize=t_optimize, ideal=t_ideal)
     report = FileReport.of(source=source, material=settings.materials.material, format=model.format,
                            unit=model.unit, meshes=tuple(records),
                            file_edge_tolerance_mm=model.max_edge_tolerance_mm, materials=names,
                            seconds_by_stage=stages, partial=model.partial,
-                           seconds=read.seconds + sew_seconds + t_mesh + t_optimize + t_measure + t_weld + t_uv
-                           + t_lod + t_scene)
+                           seconds=read.seconds + sew_seconds + t_mesh + t_optimize + t_ideal + t_measure
+                           + t_weld + t_uv + t_lod + t_scene)
     if scene_record is not None:
         report = dataclasses.replace(report, scene=scene_record, triangles=scene_record.triangles_after,
                                      triangles_drawn=scene_record.triangles_drawn_after)
@@ -605,7 +607,7 @@ def mesh_part(sewn: SewnPrototype, part_settings, estimate: int | None = None):
     # the triangulations into arrays or the part's assembly (measured: 0.8 s of the rim's
     # 1.4 s at 0.5 mm).
     return part, dataclasses.replace(report, seconds_mesh=time.perf_counter() - t0 - report.seconds_measure
-                                     - report.seconds_optimize)
+                                     - report.seconds_optimize - report.seconds_ideal)
 
 
 def heal_part(part, sewn: SewnPrototype, part_settings, mesh):

@@ -726,7 +726,7 @@ def test_the_flags_are_the_documented_ones():
     # --deviation-attribute, the scene stage's four and delivery's three are the new flags.
     assert {f for s in table.TABLE for f in s.flags} == {
         "--tolerance", "--tolerance-rel", "--angle", "--max-edge", "--max-triangles", "--no-guarantee",
-        "--optimize",
+        "--no-optimize", "--ideal",
         "--sewing-tolerance", "--no-sew", "--no-weld", "--crease", "--material", "--format", "--jobs", "-j",
         "--scheduler", "--memory-limit", "--part-timeout", "--allow-partial", "--no-report-3d",
         "--deviation-attribute", "--hidden-removal", "--instance-shapes", "--min-screen-fraction", "--merge",

@@ -17,9 +17,13 @@ from prep.kernel.optimize import SLIVER_DEG, locked_vertices, min_angles_deg
 from prep.mesh.edges import coincidence_eps, edge_stats
 
 TOL = 0.1  # mm
-# Measured with this code: rim.step 50956 -> 39714 (22%), body_panel.step 8062 -> 4838 (40%).
+# Measured with this code: rim.step 28362 -> 26552 (6.4%), body_panel.step 3886 -> 3292 (15%).
+# Since BRepMesh is given edges at the tolerance and its faces their edges' deflection
+# (tessellate.EDGE_RESERVE, `_params`), its meshes are leaner and the stage has less to take
+# (it took 22% and 40% of 50956 and 8062 before). The rim's mesh is mostly its edge
+# polygons, which the stage keeps.
 # The floors leave room for OCCT's own run-to-run noise, not for a regression.
-MIN_REMOVED = {"rim.step": 0.15, "body_panel.step": 0.30}
+MIN_REMOVED = {"rim.step": 0.04, "body_panel.step": 0.10}
 
 
 @pytest.fixture(params=sorted(MIN_REMOVED))
@@ -130,7 +134,52 @@ def test_part_far_from_origin_optimizes_like_at_origin(kind, tmp_path):
 def test_setting_reaches_the_mesher():
     from prep.config.settings import Settings
 
-    # Off by default for now: the stage costs more end-to-end time than issue 14 allows
-    # (bench/tradeoff.py on rim, body_panel, screw, wrenchnut: optimize 4.7 s of 18 s).
-    assert Settings.from_options().mesh_settings(100.0).optimize is False
-    assert Settings.from_options(optimize=True).mesh_settings(100.0).optimize is True
+    # On by default: with BRepMesh's leaner meshes the whole conversion with the stage
+    # takes 1.07x the time it took without it before (bench/tradeoff.py, 16 files, geometric
+    # mean), within issue 14's 1.15. The kernel's MeshSettings keeps False: a caller of
+    # mesh_prototype asks for the stage.
+    assert Settings.from_options().mesh_settings(100.0).optimize is True
+    assert Settings.from_options(optimize=False).mesh_settings(100.0).optimize is False
+
+
+def test_report_gives_n_over_ideal_of_a_cylinder_in_closed_form(tmp_path):
+    # tessellation.ideal: the part's N_ideal at its measured deviation e. A cylinder has it
+    # in closed form (prep.kernel.ideal's model): the side, curved one way, is covered by
+    # strips as long as the face (C = 1, l1 = sqrt(2 e R), l2 = D); each cap by one
+    # triangle per D^2 or by its boundary polygon, a circle of ceil(2 pi sqrt(R / 8 e))
+    # chords; per face the larger of the interior and the polygon count.
+    import math
+
+    import cadquery as cq
+    from conftest import step_proto
+    from test_tessellate import mesh
+
+    r, h = 20.0, 50.0
+    proto = step_proto(cq.Workplane().cylinder(h, r), tmp_path, "cyl")
+    part, rep = mesh(proto, TOL, ideal=True)
+    e = rep.max_deviation_mm
+    assert 0 < e <= TOL and rep.seconds_ideal > 0
+    circle = math.ceil(2 * math.pi * math.sqrt(r) / math.sqrt(8 * e))
+    want = 0.0
+    for f in range(part.n_faces):
+        p = part.positions[part.vertex_face == f]
+        d = float(np.linalg.norm(np.ptp(p, axis=0)))
+        if np.ptp(p[:, 2]) > h / 2:  # the side: two circles and the seam, twice
+            n_int = 2 * math.pi * r * h / (math.sqrt(2 * e * r) * d)
+            want += max(n_int, 2 * circle + 2 - 2)
+        else:
+            want += max(math.pi * r * r / d ** 2, circle - 2)
+    assert rep.ideal_triangles == pytest.approx(want, rel=1e-6)
+    print(f"\ncylinder: {rep.triangles} triangles, N_ideal {want:.1f}, N / N_ideal {rep.triangles / want:.2f}")
+    # Through the whole conversion: the part's record and the stage's clock.
+    import prep
+
+    step = tmp_path / "cyl.step"
+    report = prep.convert(step, chord_tolerance_mm=TOL, ideal=True).report
+    (rec,) = report.meshes
+    assert rec.ideal_triangles == pytest.approx(want, rel=1e-6)
+    assert rec.n_over_ideal == pytest.approx(rep.triangles / want, rel=1e-6)
+    assert report.seconds_by_stage.ideal > 0
+    off = prep.convert(step, chord_tolerance_mm=TOL).report
+    assert off.meshes[0].ideal_triangles is None and off.meshes[0].n_over_ideal is None
+    assert off.seconds_by_stage.ideal == 0.0

@@ -222,7 +222,7 @@ def test_huge_request_fails_fast_with_advice(tmp_path):
     # A 5 m body at 0.01 mm would need millions of triangles: it must stop before meshing
     # with an actionable one-line message, not exhaust memory or run for hours.
     proto = _car_body(tmp_path)
-    budget = 2_000_000
+    budget = 1_000_000  # the estimate at 0.01 mm is about 2.0 M
     t0 = time.perf_counter()
     with pytest.raises(TessellationError) as info:
         mesh(proto, 0.01, max_triangles=budget)

@@ -130,11 +130,12 @@ def test_closed_solid_heals_to_zero_open_and_non_manifold(kind):
 
 
 def test_rim_heals_fast(sample_mesh):
-    """The sample rim meshed at 0.01 mm: 222k triangles, 137k vertices, closed. Measured
-    heal_mesh time on the 2-core development machine (shared with other work): 0.5 s
-    (0.9 s before labels were computed once and shared by the stages)."""
+    """The sample rim meshed at 0.01 mm: 142k triangles, closed (222k before BRepMesh was
+    given edges at the tolerance). Measured heal_mesh time on the 2-core development
+    machine (shared with other work): 0.5 s at 222k (0.9 s before labels were computed
+    once and shared by the stages)."""
     _, part, _ = sample_mesh("rim.step", 0.01, guarantee=False)
-    assert part.n_triangles > 200_000
+    assert part.n_triangles > 120_000
     t0 = time.perf_counter()
     _, rep = heal_mesh(part, tolerance_mm=0.05, boundary_points=np.zeros((0, 3)))
     elapsed = time.perf_counter() - t0

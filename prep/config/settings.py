@@ -262,7 +262,7 @@ class Settings:
         return MeshSettings(chord_tolerance_mm=tol, angle_deg=t.angle_deg,
                             max_edge_length_mm=t.max_edge_length_mm, guarantee=t.guarantee,
                             max_triangles=t.max_triangles, max_seconds=t.max_seconds,
-                            algo=t.mesh_algo, optimize=t.optimize)
+                            algo=t.mesh_algo, optimize=t.optimize, ideal=t.ideal)
 
     def key(self) -> str:
         """sha256 hex of the settings that can change what is written, for a cache: equal

@@ -101,10 +101,15 @@ TABLE: tuple[Setting, ...] = (
     Setting("guarantee", "tessellation", "bool", True,
             help="measure every face's deviation and refine the faces over the tolerance",
             flags=("--no-guarantee",), override=True),
-    Setting("optimize", "tessellation", "bool", False,
+    Setting("optimize", "tessellation", "bool", True,
             help="after the guarantee, simplify each face's mesh where its exact surface allows "
                  "(fewer triangles, same tolerance; prep.kernel.optimize)",
-            flags=("--optimize",), override=True),
+            flags=("--no-optimize",), override=True),
+    Setting("ideal", "tessellation", "bool", False,
+            help="report each part's N_ideal, the fewest triangles an ideal mesher would need for "
+                 "its measured deviation, and N / N_ideal (prep.kernel.ideal; a stage of its own, "
+                 "about 3x the meshing's time on curved parts)",
+            flags=("--ideal",)),
     Setting("max_triangles", "tessellation", "int", 5_000_000, range="[1, inf)",
             help="triangle budget per part; a request predicted to need more fails with a "
                  "suggested tolerance",

@@ -42,11 +42,11 @@ keeps its mesh.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
 from prep.kernel.tessellate import _FaceMesh, distances
+from prep.mesh.canonical import canonical_copies, canonical_diagonals, canonical_order, canonical_tris, local_positions
 from prep.mesh.subdivide import unique_edges
 
 # The error target given to meshoptimizer, as a fraction of the face's limit: its quadric
@@ -160,106 +160,6 @@ def _simplify(local: np.ndarray, tris: np.ndarray, lock: np.ndarray, error_mm: f
                                                 vertex_lock=flags,
                                                 options=almeshopt.SIMPLIFY_ERROR_ABSOLUTE)
     return out.reshape(-1, 3).astype(np.int64)
-
-
-def _local_positions(p: np.ndarray) -> np.ndarray:
-    """(n, 3) float32: positions relative to the face's centre on a power-of-two grid of
-    about 2^-20 of its extent. float32 because meshoptimizer takes it; the grid so that a
-    part moved far from the origin (whose float64 coordinates then differ in the last
-    bits) simplifies the same (tests/test_tessellate.py's translation test)."""
-    lo, hi = p.min(axis=0), p.max(axis=0)
-    extent = float((hi - lo).max()) or 1.0
-    step = 2.0 ** math.floor(math.log2(extent * 2.0 ** -20))
-    centre = np.round((lo + hi) / 2 / step) * step
-    return np.ascontiguousarray((np.round((p - centre) / step) * step).astype(np.float32))
-
-
-def _canonical_order(local: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """(n,) the vertices sorted by their grid positions (`_local_positions`), then by (u, v)
-    (a seam's two copies of a node share the position): an order that does not depend on
-    the order BRepMesh numbered them in, which differs between a part and its translated
-    copy (the same nodes and triangles, numbered otherwise)."""
-    uvr = np.round(uv, 9)
-    return np.lexsort((uvr[:, 1], uvr[:, 0], local[:, 2], local[:, 1], local[:, 0]))
-
-
-def _canonical_tris(tris: np.ndarray) -> np.ndarray:
-    """(t, 3) the triangles with their smallest index first (orientation kept), sorted
-    row by row: meshoptimizer's result depends on the order of its index buffer."""
-    r = np.argmin(tris, axis=1)
-    cols = (r[:, None] + np.arange(3)[None, :]) % 3
-    t = np.take_along_axis(tris, cols, axis=1)
-    return t[np.lexsort((t[:, 2], t[:, 1], t[:, 0]))]
-
-
-# Two triangles whose four corners lie on one circle in (u, v), to this fraction of their
-# size to the fourth (the in-circle determinant's scale), are a tie for a Delaunay mesher:
-# BRepMesh breaks it by rounding, so on a face's regular (u, v) grid (a torus, a cylinder)
-# a part and its translated copy get other diagonals in a third of the cells.
-COCIRCULAR = 1e-7
-
-
-def _canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, passes: int = 8) -> np.ndarray:
-    """(t, 3) `tris` with the diagonal of every (u, v)-cocircular pair of triangles (a tie,
-    COCIRCULAR) chosen by `rank` (the lower pair of ranks), where the other diagonal keeps
-    both triangles' (u, v) orientation: the ties BRepMesh broke by rounding, broken the
-    same way wherever the part sits. Interior edges only: vertices and open edges stay."""
-    tris = tris.copy()
-    n = len(uv)
-    for _ in range(passes):
-        t = len(tris)
-        a_all, b_all, c_all = tris.ravel(), tris[:, [1, 2, 0]].ravel(), tris[:, [2, 0, 1]].ravel()
-        key = a_all * n + b_all
-        srt = np.argsort(key)
-        # Each interior edge once: its half-edge from the lower rank, matched to its twin.
-        half = np.flatnonzero(rank[a_all] < rank[b_all])
-        tw = key[srt][np.minimum(np.searchsorted(key[srt], b_all[half] * n + a_all[half]), len(key) - 1)]
-        ok = tw == b_all[half] * n + a_all[half]
-        half = half[ok]
-        twin = srt[np.searchsorted(key[srt], b_all[half] * n + a_all[half])]
-        a, b, c, d = a_all[half], b_all[half], c_all[half], c_all[twin]
-        lo, hi = np.minimum(rank[c], rank[d]), np.maximum(rank[c], rank[d])
-        want = (lo < rank[a]) | ((lo == rank[a]) & (hi < rank[b]))
-        want &= c != d
-        if not want.any():
-            break
-        half, twin, a, b, c, d = half[want], twin[want], a[want], b[want], c[want], d[want]
-        # Cocircular in (u, v), relative to the pair's size.
-        pa, pb, pc = uv[a] - uv[d], uv[b] - uv[d], uv[c] - uv[d]
-        rows = np.stack([np.concatenate([q, (q * q).sum(axis=1, keepdims=True)], axis=1) for q in (pa, pb, pc)], axis=1)
-        det = np.linalg.det(rows)
-        size = np.maximum.reduce([(q * q).sum(axis=1) for q in (pa, pb, pc)])
-        # The ties only (few) go on to the other tests.
-        tt = np.flatnonzero(np.abs(det) <= COCIRCULAR * size * size)
-        ta, tb, tc, td = a[tt], b[tt], c[tt], d[tt]
-        # (c, d) not already an edge: looked up in the sorted directed keys, both ways
-        # round (as np.isin on undirected keys, without its sort).
-        sk = key[srt]
-        def present(q):
-            return sk[np.minimum(np.searchsorted(sk, q), len(sk) - 1)] == q
-        have = present(tc * n + td) | present(td * n + tc)
-        # The flipped pair (a, d, c), (d, b, c) keeps the orientation of (a, b, c).
-        def area(x, y, z):
-            u1, u2 = uv[y] - uv[x], uv[z] - uv[x]
-            return u1[:, 0] * u2[:, 1] - u1[:, 1] * u2[:, 0]
-        s0 = np.sign(area(ta, tb, tc))
-        keep = (np.sign(area(ta, td, tc)) == s0) & (np.sign(area(td, tb, tc)) == s0) & (s0 != 0)
-        keep &= np.sign(area(tb, ta, td)) == s0
-        sel = tt[keep & ~have]
-        if len(sel) == 0:
-            break
-        t1, t2 = half[sel] // 3, twin[sel] // 3
-        # An independent set: per triangle, only its candidate of lowest (rank a, rank b).
-        prio = np.empty(len(sel), dtype=np.int64)
-        prio[np.lexsort((rank[b[sel]], rank[a[sel]]))] = np.arange(len(sel))
-        best = np.full(t, len(sel), dtype=np.int64)
-        np.minimum.at(best, t1, prio)
-        np.minimum.at(best, t2, prio)
-        go = (best[t1] == prio) & (best[t2] == prio)
-        s = sel[go]
-        tris[t1[go]] = np.stack([a[s], d[s], c[s]], axis=1)
-        tris[t2[go]] = np.stack([d[s], b[s], c[s]], axis=1)
-    return tris
 
 
 def _samples(fm: _FaceMesh, tris: np.ndarray, edges: np.ndarray):
@@ -409,6 +309,16 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
         return fm, 0
     if n >= 2 ** 20:
         return fm, 0  # the sample keys (`_Measured`) would overflow int64
+    p, nor, uv = fm.positions, fm.normals, fm.uv
+    local = local_positions(p)
+    # meshoptimizer sees the face in a canonical numbering (`canonical_order`): `order`
+    # maps it to fm's, `rank` back; with its pole copies chosen and its (u, v) ties broken
+    # by that numbering (`canonical_copies`, `canonical_diagonals`). Together: the same
+    # input wherever the part sits. The locks and open edges are those of that input.
+    order = canonical_order(local, uv)
+    rank = np.empty(n, dtype=np.int64)
+    rank[order] = np.arange(n)
+    tris = canonical_diagonals(uv, canonical_copies(local, uv, tris, rank), rank, local)
     unique0 = unique_edges(tris)
     lock = locked_vertices(tris, n, unique0)
     if lock.all():
@@ -416,15 +326,6 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     open_before, nm_before = _open_edges(tris, n, unique0)
     if nm_before:
         return fm, 0
-    p, nor, uv = fm.positions, fm.normals, fm.uv
-    local = _local_positions(p)
-    # meshoptimizer sees the face in a canonical numbering (`_canonical_order`): `order`
-    # maps it to fm's, `rank` back; and with its (u, v) ties broken by that numbering
-    # (`_canonical_diagonals`). Together: the same input wherever the part sits.
-    order = _canonical_order(local, uv)
-    rank = np.empty(n, dtype=np.int64)
-    rank[order] = np.arange(n)
-    tris = _canonical_diagonals(uv, tris, rank)
     if not (_facing(p, nor, tris) > 0).all():
         return fm, 0  # a fold or pole fan already there: nothing to compare against
     uv_sign0 = _uv_sign(uv, tris)
@@ -438,7 +339,7 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     extent = float((p.max(axis=0) - p.min(axis=0)).max())
     bound = min(limit_mm + 1e-9 * max(1.0, extent) + 8 * np.finfo(float).eps * float(np.abs(p).max()), ceiling)
     local_c = np.ascontiguousarray(local[order])
-    tris_c = _canonical_tris(rank[tris])
+    tris_c = canonical_tris(rank[tris])
     used0 = np.unique(tris)
     e0, _ = unique_edges(tris)
     ring = np.concatenate([e0, e0[:, ::-1]])  # (2e, 2) directed original edges

@@ -17,6 +17,7 @@ shared B-rep edges stay conforming, with no cracks.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -46,6 +47,7 @@ from prep.kernel.read import CadPrototype
 from prep.kernel.triangulation import FaceTriangulation, copy_triangulations
 from prep.errors import TessellationError
 from prep.mesh.part import Part
+from prep.mesh.canonical import canonical_copies, canonical_diagonals, canonical_order, local_positions
 from prep.mesh.subdivide import boundary_edges, split_edges, unique_edges
 from prep.mesh.edges import coincidence_eps, merge_coincident
 
@@ -76,6 +78,9 @@ class MeshSettings:
         max_rounds: refinement rounds at most.
         optimize: after the guarantee, simplify each face's mesh as far as its exact
             surface allows (`prep.kernel.optimize`); False keeps BRepMesh's mesh as refined.
+            False here (a direct caller asks for the stage); prep's settings table turns
+            it on by default (`tessellation.optimize`).
+        ideal: compute N_ideal (`prep.kernel.ideal`) at the measured deviation for the report.
     """
 
     chord_tolerance_mm: float
@@ -87,6 +92,7 @@ class MeshSettings:
     algo: str = "delabella"
     max_rounds: int = 8
     optimize: bool = False
+    ideal: bool = False
 
 
 @dataclass(frozen=True)
@@ -120,6 +126,8 @@ class MeshReport:
     message: str = ""
     triangles_removed: int = 0
     seconds_optimize: float = 0.0
+    ideal_triangles: float | None = None  # N_ideal at max_deviation_mm; None unless asked
+    seconds_ideal: float = 0.0
 
 
 @dataclass
@@ -138,11 +146,33 @@ class _FaceMesh:
         return np.concatenate([self.cent_err, self.edge_err])
 
 
+# BRepMesh's curve tessellator holds every edge polygon to half the `Deflection` and half
+# the `Angle` it is given (measured on a cylinder's circles: a 1 mm deflection and 20 degrees
+# gave 10-degree segments, 0.01 mm gave 0.0049 mm chords; on rim.step at 0.1 mm the boundary
+# midpoints peaked at 0.50 of the tolerance), while the faces get `DeflectionInterior` as
+# given. Edges were therefore twice as fine as the settings ask, and since both faces of an
+# edge share its polygon and the per-face optimize stage must keep it, they set the triangle
+# count of boundary-dominated parts (rim.step at 0.1 mm: 17,666 of 34,425 vertices were
+# boundary nodes). prep gives BRepMesh twice the angle and twice (1 - EDGE_RESERVE) of the
+# deflection, so that each polygon turns by the angular setting per segment and keeps its
+# chord error a little under the tolerance (rim.step at 0.1 mm: 50,956 triangles to
+# 29,976, the boundary midpoints then peaking at 0.89 of it). The reserve: GCPnts samples
+# the chord error, it does not bound it, and the guarantee re-meshes a face whose edge
+# polygon passes the tolerance, which costs more than the triangles saved.
+EDGE_RESERVE = 0.1
+
+
 def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = True) -> IMeshTools_Parameters:
     p = IMeshTools_Parameters()
-    p.Deflection = deflection
+    p.Deflection = 2.0 * (1.0 - EDGE_RESERVE) * deflection
     p.DeflectionInterior = deflection
-    p.Angle = angle_rad
+    # ForceFaceDeflection stays off: BRepMesh then meshes a face at the larger of its
+    # DeflectionInterior and its edges' deflection, and the guarantee refines what passes
+    # the tolerance, locally. That measured far fewer triangles than BRepMesh's own
+    # interior at the tolerance, every face within it: at 0.1 mm body_panel.step 3,886
+    # against 8,312, wheel_assembly.step 184,782 against 266,744; as1-oc-214-mat.stp at
+    # 0.03 mm 1,956 against 25,308 (its B-spline hole faces took 1,513 each).
+    p.Angle = min(2.0 * angle_rad, math.pi)
     p.AngleInterior = angle_rad
     p.MeshAlgo = _ALGOS[algo]
     p.Relative = False
@@ -545,10 +575,36 @@ def _split(face, fm: _FaceMesh, marked: np.ndarray, boundary: np.ndarray) -> np.
     return kept
 
 
+def _canonical_ties(face, fm: _FaceMesh) -> None:
+    """Re-break BRepMesh's (u, v) Delaunay ties and its choice among a pole's copies on fm
+    by a numbering that does not depend on where the part sits (`prep.mesh.canonical`),
+    re-measuring the triangles that changed, in place. Refinement splits by triangle, so
+    without it a part and its copy 4 m out (other ties: measured on a filleted box's
+    corner spheres) refine to other meshes."""
+    local = local_positions(fm.positions)
+    order = canonical_order(local, fm.uv)
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    tris = canonical_diagonals(fm.uv, canonical_copies(local, fm.uv, fm.tris, rank), rank, local)
+    changed = (tris != fm.tris).any(axis=1)
+    if not changed.any():
+        return
+    old = _FaceMesh(fm.positions, fm.normals, fm.uv, fm.tris, fm.fingerprint, fm.cent_err, fm.edges, fm.edge_err)
+    fm.tris = np.concatenate([tris[~changed], tris[changed]])
+    measure(face, fm, old, ~changed)
+    used = np.zeros(len(fm.positions), dtype=bool)
+    used[fm.tris] = True
+    if not used.all():  # a pole copy no triangle takes any more
+        remap = np.cumsum(used) - 1  # monotonic: fm.edges stay sorted pairs
+        fm.positions, fm.normals, fm.uv = fm.positions[used], fm.normals[used], fm.uv[used]
+        fm.tris, fm.edges = remap[fm.tris], remap[fm.edges]
+
+
 def refine_locally(face, fm: _FaceMesh, target: float, max_iter: int = 12) -> bool:
     """Split the interior edges around samples over `target` until the face holds it.
     Returns True when it does; False when offending samples remain on the face's boundary
     (the B-rep edge discretisation itself is too coarse: only OCCT can re-mesh that)."""
+    _canonical_ties(face, fm)
     for _ in range(max_iter):
         edges, tri_edge = unique_edges(fm.tris)
         boundary = boundary_edges(tri_edge, len(edges))
@@ -558,8 +614,23 @@ def refine_locally(face, fm: _FaceMesh, target: float, max_iter: int = 12) -> bo
             return True
         if (bad_e & boundary).any():
             return False
-        marked = bad_e.copy()
-        marked[tri_edge[bad_t].ravel()] = True
+        # The edges over the target, and for a triangle over it at its centroid with no
+        # such edge, its worst interior edge: not every edge of every bad triangle. On
+        # BRepMesh's grids of analytic faces the error is anisotropic (as1_motor.step's
+        # 32 m tori: 243 mm cells along the major circle, 65 mm across, the error on the
+        # long edges): splitting all three edges of each bad triangle took that part to
+        # 2,901,510 triangles, these to 1,784,740 (and on the trade-off files at 0.1 mm
+        # never to more, e.g. bug27693_cornetta 20,024 to 17,854).
+        marked = bad_e & ~boundary
+        lone = bad_t & ~marked[tri_edge].any(axis=1)
+        if lone.any():
+            # Every edge within rounding of the worst: a symmetric triangle's equal edges
+            # must not be chosen by the order of its corners, which differs between a part
+            # and its copy moved 4 m out.
+            te = tri_edge[lone]
+            err = np.where(boundary[te], -np.inf, fm.edge_err[te])
+            top = err.max(axis=1, keepdims=True)
+            marked[te[(err >= top - 1e-6 * np.abs(top)) & np.isfinite(err)]] = True
         marked &= ~boundary
         if not marked.any():
             return False
@@ -843,7 +914,24 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         triangles_removed=removed,
         seconds_optimize=t_optimize,
     )
+    if settings.ideal:
+        t0 = time.perf_counter()
+        report = dataclasses.replace(report, ideal_triangles=_ideal_triangles(faces, meshes, report),
+                                     seconds_ideal=time.perf_counter() - t0)
     return part, report
+
+
+def _ideal_triangles(faces, meshes, report: MeshReport) -> float | None:
+    """N_ideal (`prep.kernel.ideal.IdealCount`) of the meshed faces at the part's measured
+    deviation (at the tolerance where it measured 0: planes only), each face's extent
+    from its mesh; None where it is not finite."""
+    from prep.kernel.ideal import IdealCount
+
+    kept = [(f, m) for f, m in zip(faces, meshes) if m is not None and len(m.positions)]
+    diag = [float(np.linalg.norm(np.ptp(m.positions, axis=0))) for _, m in kept]
+    e = report.max_deviation_mm if report.max_deviation_mm > 0 else report.tolerance_mm
+    n = IdealCount([f for f, _ in kept], diag)(e)
+    return float(n) if math.isfinite(n) and n > 0 else None
 
 
 def _optimize(faces, meshes, measured, targets, tol: float, settings: MeshSettings) -> int:

@@ -349,6 +349,10 @@ class MeshRecord(Record):
             deviation of the file as written), float32's rounding otherwise (not included).
         triangles_removed: triangles the optimize stage removed from the tessellated mesh
             (0 with tessellation.optimize off).
+        ideal_triangles: N_ideal, the fewest triangles an ideal mesher would need to hold
+            the part's measured deviation (`prep.kernel.ideal`); null unless
+            tessellation.ideal asks for it.
+        n_over_ideal: triangles / ideal_triangles; null with it.
     """
 
     name: str
@@ -378,6 +382,8 @@ class MeshRecord(Record):
     position_step_mm: float | None = None
     position_error_mm: float = 0.0
     triangles_removed: int = 0
+    ideal_triangles: float | None = None
+    n_over_ideal: float | None = None
 
     def as_written(self, step_mm: float | None, error_mm: float) -> MeshRecord:
         """This record once its mesh is written with positions on a grid of `step_mm` (None:
@@ -404,7 +410,9 @@ class MeshRecord(Record):
             rounds=mesh.rounds, open_edges=healing.open_edges_after, message=mesh.message,
             healing=healing, uv=uv, materials=tuple(materials), lods=tuple(lods), instances=instances,
             worst_deviation_at_mm=worst_deviation_at_mm,
-            faces_occt_geometry=mesh.faces_occt_geometry, triangles_removed=mesh.triangles_removed)
+            faces_occt_geometry=mesh.faces_occt_geometry, triangles_removed=mesh.triangles_removed,
+            ideal_triangles=mesh.ideal_triangles,
+            n_over_ideal=None if mesh.ideal_triangles is None else mesh.triangles / mesh.ideal_triangles)
 
 
 # --------------------------------------------------------------------------- file records
@@ -452,6 +460,8 @@ class StageSeconds(Record):
         write: writing the glTF, s; null until it is written (`prep.api.Conversion.save`).
         optimize: the optimize stage (fewer triangles per face, checked against the exact
             surface; `prep.kernel.optimize`), s; 0 with tessellation.optimize off.
+        ideal: computing N_ideal for the report (`prep.kernel.ideal`), s; 0 with
+            tessellation.ideal off.
     """
 
     read: float
@@ -464,6 +474,7 @@ class StageSeconds(Record):
     scene: float = 0.0
     write: float | None = None
     optimize: float = 0.0
+    ideal: float = 0.0
 
 
 @dataclass(frozen=True, kw_only=True)
