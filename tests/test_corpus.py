@@ -309,16 +309,12 @@ def test_crack_subset_open_length_falls_95_percent(corpus, crack_plain, capsys):
     assert after <= 0.05 * before, "\n".join(rows)
 
 
-# Both of OCCT's meshers mesh this file's plane face 11 over its round hole (the inner
-# wire touches the outer one at a vertex): the blade (face 10) that stands on the hole's
-# edge then borders no triangles, 105.8 mm of crack no healing can close. prep reports the
-# face (faces_area_mismatch, test below); strict: a fix shows up as XPASS.
-_HOLE_MESHED_OVER = {"occt/ec_turbine-A.stp": "OCCT meshes plane face 11 over its inner wire; "
-                     "105.8 mm of face 10's edge has no partner"}
-
-
-@pytest.mark.parametrize("rel", [pytest.param(r, marks=pytest.mark.xfail(reason=_HOLE_MESHED_OVER[r], strict=True))
-                                 if r in _HOLE_MESHED_OVER else r for r in CRACK_SUBSET])
+# ec_turbine-A's plane face 11 (its round inner wire touches the outer one at a vertex)
+# was meshed over its hole by both of OCCT's meshers, and 105.8 mm of the blade standing
+# on the hole's edge (face 10) bordered no triangles: a strict xfail here until prep gave
+# BRepMesh its edges at the tolerance (tessellate._params), which meshes the face right;
+# its crack length is now 0.
+@pytest.mark.parametrize("rel", CRACK_SUBSET)
 def test_crack_subset_cracks_left_are_small(corpus, crack_plain, rel):
     """Per file, what stays open off the sewn B-rep's true free boundary (cracks) is at
     most 5% of what plain meshing left open, and the measured deviation still holds."""
@@ -338,14 +334,16 @@ def test_healing_never_flips(corpus):
 
 def test_meshes_over_untrimmed_regions_are_reported(corpus):
     """A face whose mesh covers another region than its trimmed face measures perfect
-    against its surface; prep compares areas and says so. The one known case is flagged,
-    and no valid B-rep of the corpus is flagged falsely."""
+    against its surface; prep compares areas and says so (the detector's own test:
+    tests/test_tessellate.py, a plate meshed over its hole). No valid B-rep of the corpus
+    is flagged falsely. The one corpus case, ec_turbine-A's face 11 (a plane whose round
+    inner wire touches the outer one), was meshed over its hole by BRepMesh (1516 mm2
+    against 629) until prep gave it edges at the tolerance; it is meshed right now (its
+    faces within 7% of their areas, measured) and so not flagged."""
     flagged = {rel: sum(m["faces_area_mismatch"] for m in p["meshes"])
                for rel, p in corpus["entries"].items() if p["status"] == "ok"}
-    assert flagged["occt/ec_turbine-A.stp"] >= 1
-    msg = " ".join(m["message"] for m in corpus["entries"]["occt/ec_turbine-A.stp"]["meshes"])
-    assert "area unlike their trimmed B-rep face" in msg, msg
-    false = {rel: n for rel, n in flagged.items() if n and rel in VALID and rel not in _HOLE_MESHED_OVER}
+    assert flagged["occt/ec_turbine-A.stp"] == 0
+    false = {rel: n for rel, n in flagged.items() if n and rel in VALID}
     assert not false, false
 
 

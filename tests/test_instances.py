@@ -229,12 +229,13 @@ def test_placed_prototype_lies_on_the_member_brep(bolts):
 
 def test_reported_distance_is_the_brute_force_hausdorff(bolts):
     """distance_mm against every triangle tried from vertices, centroids and edge midpoints
-    of both meshes, for a copy BRepMesh meshed differently."""
+    of both meshes, for a copy meshed differently (the one with an edge limit: BRepMesh now
+    meshes the moved copies alike, 466 triangles each)."""
     parts = bolts["parts"]
-    assert parts[1].n_triangles != parts[0].n_triangles
-    (m,) = find_matches([parts[0], parts[1]], [TOL, TOL])
-    there = brute_distance(place(m.matrix, samples(parts[0])), parts[1])
-    back = brute_distance(place(np.linalg.inv(m.matrix), samples(parts[1])), parts[0])
+    assert parts[5].n_triangles != parts[0].n_triangles
+    (m,) = find_matches([parts[0], parts[5]], [TOL, TOL])
+    there = brute_distance(place(m.matrix, samples(parts[0])), parts[5])
+    back = brute_distance(place(np.linalg.inv(m.matrix), samples(parts[5])), parts[0])
     assert max(there.max(), back.max()) > 1e-4   # not round-off: two meshes
     assert m.distance_mm == pytest.approx(max(there.max(), back.max()), abs=1e-9)
 
@@ -356,11 +357,13 @@ def test_deterministic_one_prototype_per_member_and_skips(bolts):
     # fit to a micron.
     other = [bolts["parts"][0], bolts["parts"][5]]
     assert find_matches(other, [TOL, 1e-3]) == [] and find_matches(other, [1e-3, TOL]) == []
-    # Too few triangles: neither prototype nor member (BRepMesh gave copies 1 and 3 more
-    # triangles than 0 and 2).
-    counts = [p.n_triangles for p in parts]
-    assert counts[1] == counts[3] > counts[0] == counts[2]
-    few = find_matches(parts, [TOL] * 4, min_triangles=counts[0] + 1)
-    assert [(m.prototype, m.member) for m in few] == [(1, 3)]
+    # Too few triangles: neither prototype nor member. The copies have 466 each, the
+    # edge-limited one 12,096: with the floor between, only that one is left, alone; at
+    # the copies' count, both others match the first.
+    small, big = bolts["parts"][0], bolts["parts"][5]
+    assert big.n_triangles > small.n_triangles == parts[1].n_triangles
+    assert find_matches([small, parts[1], big], [TOL] * 3, min_triangles=small.n_triangles + 1) == []
+    assert [(m.prototype, m.member) for m in find_matches([small, parts[1], big], [TOL] * 3,
+                                                          min_triangles=small.n_triangles)] == [(0, 1), (0, 2)]
     with pytest.raises(ValueError):
         find_matches(parts, [TOL] * 3)

@@ -153,6 +153,16 @@ def rim_atlas(rim):
 
 
 @pytest.fixture(scope="module")
+def rim_dense(sample_mesh):
+    """The rim at 0.2 mm and its atlas: enough triangles that xatlas takes long enough to
+    be stopped mid-run (at 0.5 mm it took 0.89 s here once BRepMesh was given its edges
+    at the tolerance, too short for a bound of 40% of it above 0.5 s)."""
+    proto, part, _ = sample_mesh("rim.step", 0.2)
+    part = healed(part)
+    return (proto, part), atlas_texcoords(part, UVSettings(mm_per_repeat=MM), surfaces=FaceSurfaces(proto.faces))
+
+
+@pytest.fixture(scope="module")
 def filleted_atlas(filleted):
     proto, part = filleted
     return atlas_texcoords(part, UVSettings(mm_per_repeat=MM), surfaces=FaceSurfaces(proto.faces))
@@ -305,10 +315,10 @@ def test_atlas_density_uniform_across_part_sizes():
 
 
 @pytest.mark.parametrize("fraction", [None, 0.4])
-def test_atlas_time_bound_falls_back_to_surface(rim, rim_atlas, fraction):
+def test_atlas_time_bound_falls_back_to_surface(rim_dense, fraction):
     """A bound before the child is even up (0.01 s), and one at 40% of the time xatlas
     took on this mesh (measured by the fixture): the child is killed mid-run."""
-    proto, part = rim
+    (proto, part), rim_atlas = rim_dense
     if fraction is None:
         limit = 0.01
     else:
