@@ -46,7 +46,7 @@ from __future__ import annotations
 import numpy as np
 
 from prep.kernel.tessellate import _FaceMesh, distances
-from prep.mesh.canonical import canonical_copies, canonical_diagonals, canonical_order, canonical_tris, local_positions
+from prep.mesh.canonical import canonical_mesh, canonical_tris
 from prep.mesh.subdivide import unique_edges
 
 # The error target given to meshoptimizer, as a fraction of the face's limit: its quadric
@@ -310,15 +310,11 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     if n >= 2 ** 20:
         return fm, 0  # the sample keys (`_Measured`) would overflow int64
     p, nor, uv = fm.positions, fm.normals, fm.uv
-    local = local_positions(p)
     # meshoptimizer sees the face in a canonical numbering (`canonical_order`): `order`
     # maps it to fm's, `rank` back; with its pole copies chosen and its (u, v) ties broken
-    # by that numbering (`canonical_copies`, `canonical_diagonals`). Together: the same
-    # input wherever the part sits. The locks and open edges are those of that input.
-    order = canonical_order(local, uv)
-    rank = np.empty(n, dtype=np.int64)
-    rank[order] = np.arange(n)
-    tris = canonical_diagonals(uv, canonical_copies(local, uv, tris, rank), rank, local)
+    # by that numbering (`canonical_mesh`). Together: the same input wherever the part
+    # sits. The locks and open edges are those of that input.
+    local, order, rank, tris = canonical_mesh(p, uv, tris)
     unique0 = unique_edges(tris)
     lock = locked_vertices(tris, n, unique0)
     if lock.all():

@@ -47,7 +47,7 @@ from prep.kernel.read import CadPrototype
 from prep.kernel.triangulation import FaceTriangulation, copy_triangulations
 from prep.errors import TessellationError
 from prep.mesh.part import Part
-from prep.mesh.canonical import canonical_copies, canonical_diagonals, canonical_order, local_positions
+from prep.mesh.canonical import canonical_mesh
 from prep.mesh.subdivide import boundary_edges, split_edges, unique_edges
 from prep.mesh.edges import coincidence_eps, merge_coincident
 
@@ -581,11 +581,7 @@ def _canonical_ties(face, fm: _FaceMesh) -> None:
     re-measuring the triangles that changed, in place. Refinement splits by triangle, so
     without it a part and its copy 4 m out (other ties: measured on a filleted box's
     corner spheres) refine to other meshes."""
-    local = local_positions(fm.positions)
-    order = canonical_order(local, fm.uv)
-    rank = np.empty(len(order), dtype=np.int64)
-    rank[order] = np.arange(len(order))
-    tris = canonical_diagonals(fm.uv, canonical_copies(local, fm.uv, fm.tris, rank), rank, local)
+    tris = canonical_mesh(fm.positions, fm.uv, fm.tris)[3]
     changed = (tris != fm.tris).any(axis=1)
     if not changed.any():
         return

@@ -181,3 +181,14 @@ def canonical_copies(local: np.ndarray, uv: np.ndarray, tris: np.ndarray, rank: 
         | (out[:, 0] == out[:, 2])
     out[bad] = tris[bad]
     return out
+
+
+def canonical_mesh(p: np.ndarray, uv: np.ndarray, tris: np.ndarray):
+    """All of the above for one face: (local (n, 3) float32 `local_positions`, order (n,)
+    `canonical_order`, rank (n,) its inverse, triangles (t, 3) with the pole copies and
+    the ties chosen canonically)."""
+    local = local_positions(p)
+    order = canonical_order(local, uv)
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    return local, order, rank, canonical_diagonals(uv, canonical_copies(local, uv, tris, rank), rank, local)
