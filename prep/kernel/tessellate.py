@@ -627,7 +627,6 @@ def refine_locally(face, fm: _FaceMesh, target: float, max_iter: int = 12) -> bo
             err = np.where(boundary[te], -np.inf, fm.edge_err[te])
             top = err.max(axis=1, keepdims=True)
             marked[te[(err >= top - 1e-6 * np.abs(top)) & np.isfinite(err)]] = True
-        marked &= ~boundary
         if not marked.any():
             return False
         old = _FaceMesh(fm.positions, fm.normals, fm.uv, fm.tris, fm.fingerprint,
