@@ -213,9 +213,9 @@ def _check(stats: dict, name: str) -> None:
         assert st["eval"] <= 1e-9, (name, kind, st)
         if st["points"]:
             assert st["distance"] <= DISTANCE_TOL_MM, (name, kind, st)
-            # Feet on a bound go to OCCT (see nurbs.project_many): a few per cent on big
-            # faces, more on small ones whose every edge lies on the surface boundary.
-            assert st["not_converged"] <= 0.3 * (st["points"] + st["off_points"]), (name, kind, st)
+            # Feet on a bound count as converged (nurbs.project_many): what is left to OCCT
+            # is where Newton found no descent: at most 2.1% measured (trj4_pm2, its revolved faces).
+            assert st["not_converged"] <= 0.05 * (st["points"] + st["off_points"]), (name, kind, st)
             assert st["foot"] == 0.0, (name, kind, st)
             assert st["off_unexplained"] <= 0.01 * max(st["off_points"], 1), (name, kind, st)
 
@@ -278,3 +278,98 @@ def test_periodic_wrap_and_poles_on_a_made_surface(tmp_path):
         ref_dist, _ = _occt_project(face, pts, guess)
         assert conv.mean() > 0.99
         assert np.abs(dist - ref_dist)[conv].max() <= DISTANCE_TOL_MM
+
+
+def _bspline_patch_face():
+    """A doubly curved B-spline patch (a sphere's octant made B-spline, trimmed to its own
+    bounds) as a face, with its evaluator."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace
+    from OCP.Geom import Geom_RectangularTrimmedSurface, Geom_SphericalSurface
+    from OCP.GeomConvert import GeomConvert
+    from OCP.gp import gp_Ax3
+
+    octant = Geom_RectangularTrimmedSurface(Geom_SphericalSurface(gp_Ax3(), 20.0), 0.0, math.pi / 2, 0.0, 1.2)
+    bs = GeomConvert.SurfaceToBSplineSurface_s(octant)
+    u0, u1, v0, v1 = bs.Bounds()
+    face = BRepBuilderAPI_MakeFace(bs, u0, u1, v0, v1, 1e-7).Face()
+    ev = geometry.evaluator(face)
+    assert ev is not None and ev.kind == "bspline"
+    return face, ev, (u0, u1, v0, v1)
+
+
+def test_a_foot_on_a_bound_is_the_closest_point_of_the_bounded_surface():
+    """Points beyond one bound of a patch project onto that boundary curve, converged, at
+    the distance OCCT's global search gives over the bounded surface, also from a guess on
+    the bound far along it (a step the bound cuts short is not convergence). A foot in a
+    corner is left unconverged (for OCCT's projector)."""
+    from OCP.GeomAPI import GeomAPI_ProjectPointOnSurf
+
+    face, ev, (u0, u1, v0, v1) = _bspline_patch_face()
+    rng = np.random.default_rng(5)
+    v = rng.uniform(v0 + 0.2 * (v1 - v0), v1 - 0.2 * (v1 - v0), 50)
+    edge = np.column_stack([np.full(50, u1), v])
+    s, su, sv = ev.d1(edge)
+    # Out past the u = u1 boundary, along the surface's u direction, and off it a little.
+    n = np.cross(su, sv)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    pts = s + 0.8 * su / np.linalg.norm(su, axis=1, keepdims=True) + 0.3 * n
+    far = np.column_stack([np.full(50, u1), v + 0.15 * (v1 - v0) * rng.choice([-1, 1], 50)])
+    surf = BRep_Tool.Surface_s(face)
+    occt = np.array([GeomAPI_ProjectPointOnSurf(gp_Pnt(*p), surf).LowerDistance() for p in pts.tolist()])
+    # The exact answer: the nearest of 200k points along the boundary curve (spacing 1e-4
+    # mm, so within 1e-8 mm of it). OCCT's global search is only within 1e-4 mm here.
+    curve = ev.d1(np.column_stack([np.full(200_001, u1), np.linspace(v0, v1, 200_001)]))[0]
+    best = np.array([np.sqrt(((curve - p) ** 2).sum(axis=1).min()) for p in pts])
+    assert np.all(best <= occt + 1e-9)
+    for guess in (edge, far):
+        dist, foot, conv = geometry.project(ev, pts, guess, 40.0)
+        assert conv.all()
+        assert np.allclose(foot[:, 0], u1)
+        assert np.abs(dist - best).max() <= DISTANCE_TOL_MM
+    # Past a corner: blocked both ways, not accepted.
+    c, cu, cv = (x[0] for x in ev.d1(np.array([[u1, v1]])))
+    out = c + 0.8 * cu / np.linalg.norm(cu) + 0.8 * cv / np.linalg.norm(cv)
+    dist, foot, conv = geometry.project(ev, out[None], np.array([[u1, v1]]), 40.0)
+    assert np.allclose(foot, [[u1, v1]]) and not conv[0]
+
+
+def test_threaded_projection_is_bit_identical(monkeypatch):
+    """The kernels' thread chunks (geometry.threads) change nothing: one thread and
+    several give the same distances and feet, bit for bit."""
+    face, ev, (u0, u1, v0, v1) = _bspline_patch_face()
+    rng = np.random.default_rng(9)
+    k = 4 * geometry.THREADED_MIN_POINTS + 17
+    uv = np.column_stack([rng.uniform(u0, u1, k), rng.uniform(v0, v1, k)])
+    pts = ev.d1(uv)[0] + rng.normal(0.0, 0.5, (k, 3))
+    guess = uv + rng.normal(0.0, 1e-3, (k, 2))
+    got = {}
+    for n in ("1", "3"):
+        monkeypatch.setenv("PREP_THREADS", n)
+        assert geometry.threads() == int(n)
+        got[n] = geometry.project(ev, pts, guess, 40.0) + (ev.d2(uv)[3],)
+    for a, b in zip(got["1"], got["3"]):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_compiled_unique_edges_equal_numpy(seed):
+    """prep.mesh.edge_kernel (large meshes) gives what np.unique gives, including a pole's
+    fan (one vertex in thousands of triangles) and triangles in any order."""
+    from prep.mesh import subdivide
+    from prep.mesh.edge_kernel import unique_edges_compiled
+
+    rng = np.random.default_rng(seed)
+    n = 3000
+    grid = np.arange(n).reshape(60, 50)
+    a, b, c, d = grid[:-1, :-1].ravel(), grid[:-1, 1:].ravel(), grid[1:, :-1].ravel(), grid[1:, 1:].ravel()
+    tris = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c]),
+                           np.column_stack([np.full(49, n), grid[0, 1:], grid[0, :-1]])])  # a fan
+    tris = tris[rng.permutation(len(tris))]
+    assert len(tris) >= subdivide.COMPILED_MIN_TRIANGLES
+    e = np.sort(np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1).reshape(-1, 2), axis=1)
+    keys, inverse = np.unique(e[:, 0] * (n + 1) + e[:, 1], return_inverse=True)
+    edges, inv = unique_edges_compiled(np.ascontiguousarray(tris, dtype=np.int64))
+    assert np.array_equal(edges, np.column_stack([keys // (n + 1), keys % (n + 1)]))
+    assert np.array_equal(inv, inverse.ravel())
+    edges2, tri_edge = unique_edges(tris)
+    assert np.array_equal(edges2, edges) and np.array_equal(tri_edge.ravel(), inv)

@@ -85,6 +85,10 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
             _exit_now()
         task, timeout = message
         limit_memory(task[2].jobs.memory_limit_mb)
+        # The compiled kernels' threads (prep.kernel.geometry.threads): this worker's share
+        # of the cores, so that `jobs` workers do not each take them all.
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+        os.environ["PREP_THREADS"] = str(max(1, cores // max(1, task[2].jobs.jobs)))
         if deadline is not None:
             deadline.set(time.monotonic() + timeout + PART_TIMEOUT_GRACE_S)
         try:

@@ -20,6 +20,8 @@ path. The closed forms are numpy here; the B-spline kinds run in `prep.kernel.nu
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,6 +41,46 @@ def _nurbs():
 
 
 D2 = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+# --------------------------------------------------------------------------- threads
+
+# Below twice this many points a call stays on one thread: starting a thread costs some
+# 50 us, and a B-spline Newton projection some 3 us a point.
+THREADED_MIN_POINTS = 4096
+
+
+def threads() -> int:
+    """Threads the compiled kernels may use: PREP_THREADS where set (a batch worker of
+    `jobs` sets it to its share of the cores), else the cores this process may run on."""
+    env = os.environ.get("PREP_THREADS", "")
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1))
+
+
+def _chunked(kernel, fixed: tuple, arrays: tuple) -> tuple:
+    """kernel(*fixed, *arrays) over the rows of `arrays`, split across `threads()` threads:
+    the kernels are numba `nogil`, and each row's answer depends on that row alone, so the
+    result is the same as one call's, bit for bit. Returns the kernel's outputs, rows
+    concatenated.
+
+    Why threads and not numba's `parallel=True`: the kernels keep their compiled cache and
+    their scratch buffers per call, need no threading layer (this machine's numba has no
+    TBB, and GNU OpenMP is not fork-safe), and the count follows PREP_THREADS at run time."""
+    k = len(arrays[0])
+    n = min(threads(), k // THREADED_MIN_POINTS)
+    if n <= 1:
+        return kernel(*fixed, *arrays)
+    cuts = np.linspace(0, k, n + 1).astype(np.int64)
+    # A pool per call, gone when it returns: the sewing stage forks this process, and a
+    # fork must not find threads alive (starting two costs some 0.1 ms, against the
+    # 25 ms or more of work a threaded call has).
+    with ThreadPoolExecutor(max_workers=n, thread_name_prefix="prep-kernel") as pool:
+        parts = list(pool.map(lambda j: kernel(*fixed, *(a[cuts[j]:cuts[j + 1]] for a in arrays)), range(n)))
+    if isinstance(parts[0], tuple):
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
+    return np.concatenate(parts)
 TWO_PI = 2.0 * math.pi
 
 
@@ -148,7 +190,7 @@ class SurfaceEvaluator:
         """(S, Su, Sv, Suu, Suv, Svv), each (k, 3), at (u, v) (k, 2)."""
         uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
         if self.compiled:
-            out = _nurbs().d2_many(*self._data, uv)
+            out = _chunked(_nurbs().d2_many, self._data, (uv,))
             return tuple(out[:, i] for i in range(6))
         return _CLOSED[self.kind](self._data, uv[:, 0], uv[:, 1])
 
@@ -286,10 +328,11 @@ _CLOSED = {"plane": _eval_plane, "cylinder": _eval_revolved_circle, "cone": _eva
 # --------------------------------------------------------------------------- projection
 
 def project(ev: SurfaceEvaluator, points: np.ndarray, guess: np.ndarray, scale: float,
-            max_iter: int = 40) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            max_iter: int = 40, reach=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest points on the surface to `points` (k, 3) mm by Newton's method on the squared
     distance from the (u, v) `guess` (k, 2), as OCCT's ShapeAnalysis_Surface.NextValueOfUV
-    starts from the same guess; the feet stay within the untrimmed surface's bounds.
+    starts from the same guess; the feet stay within the untrimmed surface's bounds, or
+    within `reach` ((u0, u1), (v0, v1)) where that is wider (the face's trimming box).
 
     Returns (distance (k,) mm, foot (u, v) (k, 2), converged (k,) bool). A point that did
     not converge is for the caller to project another way. `scale` (mm, the part's size)
@@ -300,7 +343,15 @@ def project(ev: SurfaceEvaluator, points: np.ndarray, guess: np.ndarray, scale: 
     if not ev.compiled:
         raise ValueError(f"project: closed-form kind {ev.kind} has an exact distance (tessellate)")
     b = np.array(ev.bounds, dtype=np.float64)
+    if reach is not None:
+        # The face's own (u, v) box where its trimming runs past the surface's bounds:
+        # OCCT evaluates the end spans' polynomials there, and so BRepMesh placed the
+        # face's nodes on that extension; the distance is to the surface as meshed.
+        r = np.asarray(reach, dtype=np.float64)
+        b[:, 0] = np.minimum(b[:, 0], r[:, 0])
+        b[:, 1] = np.maximum(b[:, 1], r[:, 1])
     for axis, period in enumerate(ev.periods):
         if period:
             b[axis] = (-np.inf, np.inf)
-    return _nurbs().project_many(*ev._data, b, points, guess, 1e-11 * max(scale, 1e-3), max_iter)
+    tol = 1e-11 * max(scale, 1e-3)
+    return _chunked(lambda *a: _nurbs().project_many(*ev._data, b, a[0], a[1], tol, max_iter), (), (points, guess))

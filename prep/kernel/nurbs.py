@@ -317,16 +317,20 @@ def _newton(ints, ku, kv, pw, vecs, reals, lo_u, hi_u, lo_v, hi_v, span_u, span_
         fix_u = (u <= lo_u and gu > 0.0) or (u >= hi_u and gu < 0.0)
         fix_v = (v <= lo_v and gv > 0.0) or (v >= hi_v and gv < 0.0)
         # At the foot r is normal to the surface (or the blocked parameter's bound holds
-        # it): the angle between r and the tangent plane is below 1e-8 rad.
+        # it): the angle between r and the tangent plane is below 1e-7 rad. That leaves
+        # the foot within 1e-7 |r| along the surface and the distance within 5e-15 |r|;
+        # tighter is below what f resolves in double precision (measured: a 20 mm sphere
+        # patch, |r| 0.85 mm, where Newton stalled at 1.3e-8 rad).
         # A degenerate derivative (a pole, a collapsed edge) makes the gradient vanish
         # without a foot there: never flat.
         rn = math.sqrt(f)
-        flat_u = fix_u or (e > 0.0 and abs(gu) <= 1e-8 * math.sqrt(e) * rn)
-        flat_v = fix_v or (g > 0.0 and abs(gv) <= 1e-8 * math.sqrt(g) * rn)
+        flat_u = fix_u or (e > 0.0 and abs(gu) <= 1e-7 * math.sqrt(e) * rn)
+        flat_v = fix_v or (g > 0.0 and abs(gv) <= 1e-7 * math.sqrt(g) * rn)
         if (flat_u and flat_v) or rn <= tol:
             return u, v, f, True
         accepted = False
         moved = 0.0
+        clipped = False
         nu, nv, fn = u, v, f
         # Newton (where the Hessian is positive definite), then Gauss-Newton (the metric
         # alone, a descent direction), then steepest descent: the first that descends.
@@ -356,6 +360,11 @@ def _newton(ints, ku, kv, pw, vecs, reals, lo_u, hi_u, lo_v, hi_v, span_u, span_
             # so Newton cannot wander to another sheet where the metric is nearly singular.
             lin = math.sqrt((cur[1, 0] * du + cur[2, 0] * dv) ** 2 + (cur[1, 1] * du + cur[2, 1] * dv) ** 2
                             + (cur[1, 2] * du + cur[2, 2] * dv) ** 2)
+            # A Newton or Gauss-Newton step shorter than tol: r is normal to the surface to
+            # within tol, and the step could not lower f in floating point (the line search
+            # below would halve it 40 times for nothing).
+            if mode < 2 and lin <= tol:
+                return u, v, f, True
             if lin > 2.0 * rn + tol:
                 du *= (2.0 * rn + tol) / lin
                 dv *= (2.0 * rn + tol) / lin
@@ -368,6 +377,7 @@ def _newton(ints, ku, kv, pw, vecs, reals, lo_u, hi_u, lo_v, hi_v, span_u, span_
             for _half in range(40):
                 nu = min(max(u + scale * du, lo_u), hi_u)
                 nv = min(max(v + scale * dv, lo_v), hi_v)
+                clipped = nu != u + scale * du or nv != v + scale * dv
                 point_at(ints, ku, kv, pw, vecs, reals, nu, nv, trial, work)
                 fn = _sq(trial, px, py, pz)
                 moved = math.sqrt((trial[0, 0] - cur[0, 0]) ** 2 + (trial[0, 1] - cur[0, 1]) ** 2
@@ -382,7 +392,9 @@ def _newton(ints, ku, kv, pw, vecs, reals, lo_u, hi_u, lo_v, hi_v, span_u, span_
             # No direction descends and r is not normal: not a foot.
             return u, v, f, False
         u, v, f = nu, nv, fn
-        if moved <= tol:
+        # A short step is convergence only where no bound cut it: a step stopped by a bound
+        # moves little, and the descent goes on along that bound at the next iteration.
+        if moved <= tol and not clipped:
             return u, v, f, True
         d2_at(ints, ku, kv, pw, vecs, reals, u, v, cur, work)
     return u, v, f, False
@@ -393,10 +405,9 @@ def project_many(ints, ku, kv, pw, vecs, reals, bounds, points, guess, tol, max_
     """The closest point on the surface to each point, by Newton's method from its guess,
     within the bounds (2, 2) [[u0, u1], [v0, v1]] (-inf/inf where periodic).
 
-    A foot that ends on a bound is left unconverged, for OCCT's projector: there OCCT
-    sometimes stops at the bound and sometimes follows the end span's polynomial past it,
-    and the measurement must not change with the kernel. Returns (distance (k,),
-    foot (k, 2), converged (k,))."""
+    A foot on one bound is the closest point of the bounded surface (Newton goes on along
+    that boundary curve), so it counts as converged; one in a corner does not. Returns (distance (k,), foot (k, 2),
+    converged (k,))."""
     k = points.shape[0]
     dist = np.empty(k)
     foot = np.empty((k, 2))
@@ -411,7 +422,11 @@ def project_many(ints, ku, kv, pw, vecs, reals, bounds, points, guess, tol, max_
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         u, v, f, conv = _newton(ints, ku, kv, pw, vecs, reals, ulo, uhi, vlo, vhi, span_u, span_v,
                                 px, py, pz, guess[i, 0], guess[i, 1], tol, max_iter, cur, trial, work)
-        ok[i] = conv and ulo < u < uhi and vlo < v < vhi
+        # A foot in a corner of the bounds is left to OCCT's projector: from a poor guess
+        # (a mesh corner's own (u, v)) Newton stops there, blocked both ways, where the
+        # closest point lies across the surface (measured on U_Joint_2's fillets: 0.64 mm
+        # at the corner, 0.011 mm OCCT's global search).
+        ok[i] = conv and not ((u <= ulo or u >= uhi) and (v <= vlo or v >= vhi))
         dist[i] = math.sqrt(f)
         foot[i, 0] = _home(u, reals[4], reals[2])
         foot[i, 1] = _home(v, reals[5], reals[3])

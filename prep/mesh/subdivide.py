@@ -22,6 +22,13 @@ import numpy as np
 _ROTATION = np.array([0, 0, 1, 0, 2, 2, 1, 0])
 
 
+# From this many triangles on, the edges come from a compiled bucket pass
+# (`prep.mesh.edge_kernel`): np.unique sorts 3m keys, which measured 0.9 s of a 7 s
+# conversion (wrenchnut.stp at 0.01 mm, 373 calls). Below it numpy is fast enough, and a
+# part of a few faces does not pay numba's import.
+COMPILED_MIN_TRIANGLES = 2048
+
+
 def unique_edges(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unique undirected edges of a triangle mesh.
 
@@ -30,6 +37,11 @@ def unique_edges(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     if len(tris) == 0:
         return np.zeros((0, 2), dtype=np.int64), np.zeros((0, 3), dtype=np.int64)
+    if len(tris) >= COMPILED_MIN_TRIANGLES:
+        from prep.mesh.edge_kernel import unique_edges_compiled
+
+        edges, inverse = unique_edges_compiled(np.ascontiguousarray(tris, dtype=np.int64))
+        return edges, inverse.reshape(-1, 3)
     e = np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1).reshape(-1, 2)
     lo, hi = e.min(axis=1).astype(np.int64), e.max(axis=1).astype(np.int64)
     # One int64 key per edge: np.unique on a 1-D key is far faster than with axis=0.
