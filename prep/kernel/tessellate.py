@@ -246,22 +246,30 @@ def _surface_normals(face, adaptor, uv, positions) -> np.ndarray:
     the surface is singular (sphere poles, cone apexes)."""
     kind = adaptor.GetType()
     grad = _analytic_gradient(adaptor, kind, positions)
-    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    ev = geometry.cached_evaluator(face)
     if grad is not None:
         # The analytic gradient points away from the axis/centre; the parametric normal
         # may point the other way (indirect axis systems). Take the sign by a vote over
         # sampled vertices weighted by |Su x Sv|: one vertex is not enough, since at a
-        # pole stored a hair past -pi/2 the parametric normal itself flips.
-        vote = 0.0
-        for i in np.unique(np.linspace(0, len(uv) - 1, min(len(uv), 64)).astype(int)):
-            if not np.all(np.isfinite(grad[i])):
-                continue
-            adaptor.D1(uv[i, 0], uv[i, 1], pnt, du, dv)
-            vote += float(np.dot(np.cross(du.Coord(), dv.Coord()), grad[i]))
+        # pole stored a hair past -pi/2 the parametric normal itself flips. (In bulk: the
+        # vote point by point through OCCT was most of this stage's time on parts of
+        # hundreds of small analytic faces.)
+        pick = np.unique(np.linspace(0, len(uv) - 1, min(len(uv), 64)).astype(int))
+        _, su, sv = ev.d1(uv[pick]) if ev is not None else _occt_d1(adaptor, uv[pick])
+        g = grad[pick]
+        ok = np.all(np.isfinite(g), axis=1)
+        vote = float(np.einsum("ij,ij->i", cross(su, sv)[ok], g[ok]).sum())
         return grad if vote >= 0 else -grad
-    ev = geometry.cached_evaluator(face)
     _, su, sv = ev.d1(uv) if ev is not None else _occt_d1(adaptor, uv)
-    return _unit_or_nan(np.cross(su, sv))
+    return _unit_or_nan(cross(su, sv))
+
+
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross products of (k, 3) arrays: np.cross written out, which costs a third
+    of np.cross's time on large arrays and a tenth on the small ones of one face."""
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1],
+                     a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
 
 
 def _occt_d1(adaptor, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -381,7 +389,7 @@ def _fill_singular_normals(positions, tris, normals) -> np.ndarray:
     bad = ~np.all(np.isfinite(normals), axis=1)
     if not bad.any():
         return normals
-    tn = np.cross(positions[tris[:, 1]] - positions[tris[:, 0]], positions[tris[:, 2]] - positions[tris[:, 0]])
+    tn = cross(positions[tris[:, 1]] - positions[tris[:, 0]], positions[tris[:, 2]] - positions[tris[:, 0]])
     acc = np.zeros_like(positions)
     for k in range(3):
         np.add.at(acc, tris[:, k], tn)
@@ -552,7 +560,7 @@ def _evaluate(face, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Exact points (s, 3) mm and outward unit normals (s, 3) at (u, v) (s, 2)."""
     ev = geometry.cached_evaluator(face)
     pts, su, sv = ev.d1(uv) if ev is not None else _occt_d1(BRepAdaptor_Surface(face, True), uv)
-    nor = _unit_or_nan(np.cross(su, sv))
+    nor = _unit_or_nan(cross(su, sv))
     if face.Orientation() == TopAbs_REVERSED:
         nor = -nor
     return pts, nor
@@ -985,7 +993,7 @@ def _area_mismatch(faces, meshes, tol: float) -> list[tuple[int, float, float]]:
         if m is None or not _has_geometry(face) or len(m.tris) == 0:
             continue
         p = m.positions[m.tris]
-        mesh_area = 0.5 * float(np.linalg.norm(np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
+        mesh_area = 0.5 * float(np.linalg.norm(cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), axis=1).sum())
         # Facets cut corners of a curved boundary: up to about tol times the perimeter,
         # taken as that of a square of the same area, twice. OCCT's default Gauss rule
         # was measured 30% off on a small trimmed B-spline face (tough_second_order,
