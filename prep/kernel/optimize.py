@@ -309,6 +309,11 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
         return fm, 0
     if n >= 2 ** 20:
         return fm, 0  # the sample keys (`_Measured`) would overflow int64
+    if locked_vertices(tris, n).all():
+        # Nothing to collapse (a plane's or a cylinder strip's mesh: every vertex on the
+        # boundary), whatever the numbering below: flipping ties moves no boundary edge.
+        # Half the faces of the trade-off files at 0.1 mm, 15% of the stage's time.
+        return fm, 0
     p, nor, uv = fm.positions, fm.normals, fm.uv
     # meshoptimizer sees the face in a canonical numbering (`canonical_order`): `order`
     # maps it to fm's, `rank` back; with its pole copies chosen and its (u, v) ties broken
