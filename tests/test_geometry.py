@@ -373,3 +373,34 @@ def test_compiled_unique_edges_equal_numpy(seed):
     assert np.array_equal(inv, inverse.ravel())
     edges2, tri_edge = unique_edges(tris)
     assert np.array_equal(edges2, edges) and np.array_equal(tri_edge.ravel(), inv)
+
+
+def test_compiled_tie_flips_equal_numpy(monkeypatch):
+    """prep.mesh.edge_kernel.flip_ties_compiled flips the same Delaunay ties as the numpy
+    passes of canonical_diagonals, on a cylinder's regular (u, v) grid (every cell a tie)
+    whose diagonals were drawn at random, and on a twisted one (a helicoid, where 3D length
+    decides)."""
+    from prep.mesh import canonical
+
+    rng = np.random.default_rng(4)
+    nu, nv = 40, 30
+    u, v = np.meshgrid(np.linspace(0, 2.0, nu), np.linspace(0, 1.5, nv), indexing="ij")
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    g = np.arange(nu * nv).reshape(nu, nv)
+    a, b, c, d = g[:-1, :-1].ravel(), g[1:, :-1].ravel(), g[1:, 1:].ravel(), g[:-1, 1:].ravel()
+    flip = rng.random(len(a)) < 0.5
+    tris = np.concatenate([np.where(flip[:, None], np.column_stack([a, b, d]), np.column_stack([a, b, c])),
+                           np.where(flip[:, None], np.column_stack([b, c, d]), np.column_stack([a, c, d]))])
+    for twist in (0.0, 0.7):
+        p = np.column_stack([10 * np.cos(uv[:, 0] + twist * uv[:, 1]), 10 * np.sin(uv[:, 0] + twist * uv[:, 1]),
+                             8 * uv[:, 1]])
+        local = canonical.local_positions(p)
+        order = canonical.canonical_order(local, uv)
+        rank = np.empty(len(order), dtype=np.int64)
+        rank[order] = np.arange(len(order))
+        got = {}
+        for limit in (10 ** 9, 0):
+            monkeypatch.setattr(canonical, "COMPILED_MIN_TRIANGLES", limit)
+            got[limit] = canonical.canonical_diagonals(uv, tris, rank, local)
+        assert (got[0] != tris).any()  # ties were flipped
+        assert np.array_equal(got[0], got[10 ** 9])

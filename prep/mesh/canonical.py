@@ -60,6 +60,13 @@ COCIRCULAR = 1e-7
 LENGTH_TIE = 1e-5
 
 
+# From this many triangles on, the ties are flipped in one compiled loop
+# (`prep.mesh.edge_kernel.flip_ties_compiled`): the passes below cost some 0.5 ms a face in
+# numpy calls, 8% of a conversion at 0.01 mm (measured on body_panel, wrenchnut, 917_fusee
+# and the rim: 1.14 s over 251 faces).
+COMPILED_MIN_TRIANGLES = 256
+
+
 def canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, local: np.ndarray,
                         passes: int = 8) -> np.ndarray:
     """(t, 3) `tris` with the diagonal of every (u, v)-cocircular pair of triangles (a tie,
@@ -77,6 +84,12 @@ def canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, loca
     tris = tris.copy()
     n = len(uv)
     q = local.astype(np.float64)
+    if len(tris) >= COMPILED_MIN_TRIANGLES:
+        from prep.mesh.edge_kernel import flip_ties_compiled
+
+        return flip_ties_compiled(np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(tris, dtype=np.int64),
+                                  np.ascontiguousarray(rank, dtype=np.int64), np.ascontiguousarray(q), passes,
+                                  COCIRCULAR, LENGTH_TIE)
     for _ in range(passes):
         t = len(tris)
         a_all, b_all, c_all = tris.ravel(), tris[:, [1, 2, 0]].ravel(), tris[:, [2, 0, 1]].ravel()
