@@ -254,3 +254,29 @@ def test_a_crashing_sewing_child_is_reported_not_fatal(monkeypatch):
     sr = sew(shape, tolerance_mm=0.03, max_seconds=30.0)
     assert sr.skipped_reason == "sewing failed: sewing process died (exit code 3)"
     assert not sr.bound_hit and sr.shape is shape and sr.free_edges == 36
+
+
+def test_sewing_cuts_only_where_a_t_junction_needs_it():
+    """Sewing runs without cutting mode first (kernel.sew._sewn, _cutting_may_help): a
+    quilt whose patches meet edge to edge sews that way, and its free edges meet only at
+    corners; a patch whose edge runs along two others' (a T-junction at its middle) is
+    left open without cutting, and the test sends it to cutting mode, which closes it.
+    Either way only the square's outer boundary stays free."""
+    from quilts import patch
+
+    from prep.kernel import sew as S
+
+    tol = 0.01
+    plain = quilt(3)
+    sewn_plain = S._sewn(plain, tol, cutting=False)[1]
+    assert not S._cutting_may_help(sewn_plain, tol)
+    tee = compound([patch(0.0, SIZE / 2, 0.0, SIZE, 7), patch(SIZE / 2, SIZE, 0.0, SIZE / 2, 5),
+                    patch(SIZE / 2, SIZE, SIZE / 2, SIZE, 9)])
+    uncut = S._sewn(tee, tol, cutting=False)[1]
+    assert free_boundary(uncut)[1] > 4 * SIZE + SIZE  # the middle edge left open, both sides
+    assert S._cutting_may_help(uncut, tol)
+    for shape in (plain, tee):
+        result = S.sew(shape, tolerance_mm=tol)
+        # The outer boundary (its edges follow the sheet's height: about 362 mm).
+        assert 4 * SIZE < result.free_boundary_length_mm < 4.03 * SIZE, result.free_boundary_length_mm
+        assert abs(result.free_boundary_length_mm - free_boundary(S._sewn(shape, tol, cutting=True)[1])[1]) < 1e-6

@@ -212,17 +212,15 @@ class _SewFailure(Exception):
     """Sewing gave no shape; the message is the skipped_reason's detail."""
 
 
-def _sew_and_fix(shape, fmap_in, tolerance_mm: float):
-    """Sew and fix in this process. Returns (shape, fields): fields holds every SewResult
-    field but shape, seconds, faces_in and the input's free boundary. Raises _SewFailure."""
-    n_in = fmap_in.Extent()
+def _sewn(shape, tolerance_mm: float, cutting: bool):
+    """(BRepBuilderAPI_Sewing after Perform, its sewn shape). Raises _SewFailure."""
     sewer = BRepBuilderAPI_Sewing(
         float(tolerance_mm),
-        True,   # option1: sewing mode (sew edges, not only analyse)
-        True,   # option2: analysis of degenerated shapes (drop faces/edges below tolerance)
-        True,   # option3: cutting mode (split edges at vertices, so partly coincident
-                #          edges and T-junctions of the B-rep sew too)
-        False,  # option4: non-manifold mode off (an edge is never shared by > 2 faces)
+        True,     # option1: sewing mode (sew edges, not only analyse)
+        True,     # option2: analysis of degenerated shapes (drop faces/edges below tolerance)
+        cutting,  # option3: cutting mode (split edges at vertices, so partly coincident
+                  #          edges and T-junctions of the B-rep sew too)
+        False,    # option4: non-manifold mode off (an edge is never shared by > 2 faces)
     )
     sewer.Add(shape)
     try:
@@ -232,6 +230,93 @@ def _sew_and_fix(shape, fmap_in, tolerance_mm: float):
         raise _SewFailure(" ".join(str(err).split()) or type(err).__name__) from err
     if sewn is None or sewn.IsNull():
         raise _SewFailure("OCCT returned no shape")
+    return sewer, sewn
+
+
+# Samples per free edge at most, for the test whether cutting mode could sew more.
+CUT_TEST_SAMPLES = 64
+
+
+def _cutting_may_help(shape, tolerance_mm: float) -> bool:
+    """Whether a free edge of `shape` passes within the tolerance of another free edge
+    away from its own ends: a partly coincident edge or a T-junction, which only sewing's
+    cutting mode can sew. Edges sewn without cutting leave neither where their free edges
+    meet only at their ends (a panel's boundary loop), and then cutting would sew nothing
+    more.
+
+    Conservative by construction: each free edge is sampled at up to CUT_TEST_SAMPLES
+    points uniform in arc length, s apart at most, and a contact is any sample within
+    tolerance + s of a sample of another edge (a point within the tolerance of an edge
+    lies within s / 2 of one of its samples), unless that sample lies that close to one of
+    the first edge's ends (the two edges share a corner there). Why by hand: OCCT has no
+    query for it, and scipy's k-d tree would cost its import (0.3 s) in the sewing child.
+    """
+    from OCP.BRepAdaptor import BRepAdaptor_Curve
+    from OCP.GCPnts import GCPnts_QuasiUniformAbscissa
+
+    edges = free_edges(shape)
+    if len(edges) < 2:
+        return False
+    pts, lab, spacing = [], [], 0.0
+    for k, edge in enumerate(edges):
+        curve = BRepAdaptor_Curve(edge)
+        length = edge_length(edge)
+        n = int(min(max(2, math.ceil(length / tolerance_mm)), CUT_TEST_SAMPLES)) + 1
+        sampler = GCPnts_QuasiUniformAbscissa(curve, n)
+        if sampler.IsDone() and sampler.NbPoints() >= 2:
+            params = [sampler.Parameter(i) for i in range(1, sampler.NbPoints() + 1)]
+        else:
+            params = np.linspace(curve.FirstParameter(), curve.LastParameter(), n).tolist()
+        spacing = max(spacing, length / max(len(params) - 1, 1))
+        pts.extend(curve.Value(float(t)).Coord() for t in params)
+        lab.extend([k] * len(params))
+    p = np.array(pts, dtype=np.float64)
+    lab = np.array(lab, dtype=np.int64)
+    first = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+    last = np.r_[first[1:], len(lab)] - 1
+    r = float(tolerance_mm) + spacing
+    # Pairs within r: points hashed to cells of size r, each checked against its own
+    # and the 26 neighbouring cells.
+    cell = np.floor((p - p.min(axis=0)) / r).astype(np.int64)
+    dims = cell.max(axis=0) + 3
+    key = ((cell[:, 0] + 1) * dims[1] + cell[:, 1] + 1) * dims[2] + cell[:, 2] + 1
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    ends = np.stack([p[first], p[last]], axis=1)  # (edges, 2, 3)
+    for dx in (-1, 0, 1):
+        for dy in (-1, 0, 1):
+            for dz in (-1, 0, 1):
+                q = key + (dx * dims[1] + dy) * dims[2] + dz
+                lo, hi = np.searchsorted(sk, q, "left"), np.searchsorted(sk, q, "right")
+                cnt = hi - lo
+                if not cnt.any():
+                    continue
+                i = np.repeat(np.arange(len(p)), cnt)
+                j = order[np.repeat(lo, cnt) + (np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt))]
+                other = lab[i] != lab[j]
+                i, j = i[other], j[other]
+                near = np.linalg.norm(p[i] - p[j], axis=1) <= r
+                i, j = i[near], j[near]
+                if len(i) == 0:
+                    continue
+                # Not at a corner: j's point away from both ends of i's edge.
+                d_end = np.linalg.norm(p[j][:, None, :] - ends[lab[i]], axis=2).min(axis=1)
+                if (d_end > r).any():
+                    return True
+    return False
+
+
+def _sew_and_fix(shape, fmap_in, tolerance_mm: float):
+    """Sew and fix in this process. Returns (shape, fields): fields holds every SewResult
+    field but shape, seconds, faces_in and the input's free boundary. Raises _SewFailure.
+
+    Sewing runs without cutting mode first, and again with it only where free edges are
+    left that cutting could sew (`_cutting_may_help`): cutting is 3.8x the time on
+    bearing.iges (0.78 s against 0.21 s) and sewed nothing more there."""
+    n_in = fmap_in.Extent()
+    sewer, sewn = _sewn(shape, tolerance_mm, cutting=False)
+    if _cutting_may_help(sewn, tolerance_mm):
+        sewer, sewn = _sewn(shape, tolerance_mm, cutting=True)
 
     fixer = ShapeFix_Shape(sewn)
     # ShapeFix must work at the scale sewing did: with its default precision (1e-7 mm) it
