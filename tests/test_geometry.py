@@ -41,6 +41,10 @@ SAMPLES = sorted((REPO / "sample_cad").glob("*.st*p")) + sorted((REPO / "sample_
 CORPUS_KINDS = ["gmsh/model1.igs", "gmsh/wing_fuselage.step", "occt/bug32596_abc_0_13.step",
                 "occt/bearing.iges", "occt/BIGES.igs", "occt/trj4_pm2-ec-214.stp"]
 DISTANCE_TOL_MM = 1e-6
+# Or this much of the part's size, where larger (issue 13's rule: 1e-6 mm or 1e-9 of the
+# part): the projector converges to 1e-11 of the part's size, 1.5e-6 mm on as1_motor's
+# 145 m assembly.
+DISTANCE_TOL_REL = 1e-9
 MAX_POINTS_PER_FACE = 400
 
 
@@ -151,9 +155,11 @@ def compare_file(path: Path, seed: int = 0) -> dict:
             # Where the two differ, each may be a local minimum: prep's counts as right
             # when OCCT's global extrema search finds it too (OCCT's Newton stopped
             # farther: prep is the more exact), and is a failure otherwise.
-            differ = converged & inside & (np.abs(diff) > DISTANCE_TOL_MM)
+            limit = max(DISTANCE_TOL_MM, DISTANCE_TOL_REL * diag)
+            st["limit"] = max(st.get("limit", 0.0), limit)
+            differ = converged & inside & (np.abs(diff) > limit)
             best = _global_distance(face, pts[differ])
-            agrees = np.abs(dist[differ] - best) <= DISTANCE_TOL_MM
+            agrees = np.abs(dist[differ] - best) <= limit
             wrong = np.zeros(len(pts), dtype=bool)
             wrong[np.flatnonzero(differ)[~agrees]] = True
             st["occt_farther"] += int((agrees & (diff[differ] < 0)).sum())
@@ -212,7 +218,7 @@ def _check(stats: dict, name: str) -> None:
         assert not kind.startswith("occt:"), f"{name}: {st['faces']} faces of kind {kind} not covered"
         assert st["eval"] <= 1e-9, (name, kind, st)
         if st["points"]:
-            assert st["distance"] <= DISTANCE_TOL_MM, (name, kind, st)
+            assert st["distance"] <= st["limit"], (name, kind, st)
             # Feet on a bound count as converged (nurbs.project_many): what is left to OCCT
             # is where Newton found no descent: at most 2.1% measured (trj4_pm2, its revolved faces).
             assert st["not_converged"] <= 0.05 * (st["points"] + st["off_points"]), (name, kind, st)
