@@ -446,7 +446,8 @@ class ShapeDistance:
         starts = np.flatnonzero(np.r_[True, f_sorted[1:] != f_sorted[:-1]])
         for a, b in zip(starts, np.r_[starts[1:], len(order)]):
             rows = order[a:b]
-            d = distances(self.faces[int(f_sorted[a])], samples[s_idx[rows]], self.ref_uv[ref_idx[rows]])
+            d = distances(self.faces[int(f_sorted[a])], samples[s_idx[rows]], self.ref_uv[ref_idx[rows]],
+                          close_guesses=False)
             if d is None:
                 continue
             np.minimum.at(best, s_idx[rows], d)

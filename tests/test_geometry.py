@@ -332,6 +332,8 @@ def test_a_foot_on_a_bound_is_the_closest_point_of_the_bounded_surface():
         assert conv.all()
         assert np.allclose(foot[:, 0], u1)
         assert np.abs(dist - best).max() <= DISTANCE_TOL_MM
+    # Guesses that may be far from their feet (bound_ok off): bound feet go to the caller.
+    assert not geometry.project(ev, pts, far, 40.0, bound_ok=False)[2].any()
     # Past a corner: blocked both ways, not accepted.
     c, cu, cv = (x[0] for x in ev.d1(np.array([[u1, v1]])))
     out = c + 0.8 * cu / np.linalg.norm(cu) + 0.8 * cv / np.linalg.norm(cv)

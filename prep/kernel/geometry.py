@@ -328,14 +328,17 @@ _CLOSED = {"plane": _eval_plane, "cylinder": _eval_revolved_circle, "cone": _eva
 # --------------------------------------------------------------------------- projection
 
 def project(ev: SurfaceEvaluator, points: np.ndarray, guess: np.ndarray, scale: float,
-            max_iter: int = 40, reach=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            max_iter: int = 40, reach=None, bound_ok: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Closest points on the surface to `points` (k, 3) mm by Newton's method on the squared
     distance from the (u, v) `guess` (k, 2), as OCCT's ShapeAnalysis_Surface.NextValueOfUV
     starts from the same guess; the feet stay within the untrimmed surface's bounds, or
     within `reach` ((u0, u1), (v0, v1)) where that is wider (the face's trimming box).
 
     Returns (distance (k,) mm, foot (u, v) (k, 2), converged (k,) bool). A point that did
-    not converge is for the caller to project another way. `scale` (mm, the part's size)
+    not converge is for the caller to project another way; so is a foot on a bound where
+    not `bound_ok`: from a guess far from the foot, Newton can stop on a bound at a local
+    minimum (measured on U_Joint_2's welded triangles, guessed from their nearest vertex:
+    1.34 mm there against 0.37 mm). `scale` (mm, the part's size)
     sets the tolerance: a foot that moves less than 1e-11 of it has converged.
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
@@ -354,4 +357,5 @@ def project(ev: SurfaceEvaluator, points: np.ndarray, guess: np.ndarray, scale: 
         if period:
             b[axis] = (-np.inf, np.inf)
     tol = 1e-11 * max(scale, 1e-3)
-    return _chunked(lambda *a: _nurbs().project_many(*ev._data, b, a[0], a[1], tol, max_iter), (), (points, guess))
+    return _chunked(lambda *a: _nurbs().project_many(*ev._data, b, a[0], a[1], tol, max_iter, bool(bound_ok)),
+                    (), (points, guess))

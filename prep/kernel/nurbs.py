@@ -401,12 +401,13 @@ def _newton(ints, ku, kv, pw, vecs, reals, lo_u, hi_u, lo_v, hi_v, span_u, span_
 
 
 @njit(cache=True, nogil=True)
-def project_many(ints, ku, kv, pw, vecs, reals, bounds, points, guess, tol, max_iter):
+def project_many(ints, ku, kv, pw, vecs, reals, bounds, points, guess, tol, max_iter, bound_ok):
     """The closest point on the surface to each point, by Newton's method from its guess,
     within the bounds (2, 2) [[u0, u1], [v0, v1]] (-inf/inf where periodic).
 
     A foot on one bound is the closest point of the bounded surface (Newton goes on along
-    that boundary curve), so it counts as converged; one in a corner does not. Returns (distance (k,), foot (k, 2),
+    that boundary curve), so it counts as converged where `bound_ok` (the guesses lie near
+    the feet); one in a corner never does. Returns (distance (k,), foot (k, 2),
     converged (k,))."""
     k = points.shape[0]
     dist = np.empty(k)
@@ -426,7 +427,9 @@ def project_many(ints, ku, kv, pw, vecs, reals, bounds, points, guess, tol, max_
         # (a mesh corner's own (u, v)) Newton stops there, blocked both ways, where the
         # closest point lies across the surface (measured on U_Joint_2's fillets: 0.64 mm
         # at the corner, 0.011 mm OCCT's global search).
-        ok[i] = conv and not ((u <= ulo or u >= uhi) and (v <= vlo or v >= vhi))
+        on_u = u <= ulo or u >= uhi
+        on_v = v <= vlo or v >= vhi
+        ok[i] = conv and not (on_u and on_v) and (bound_ok or not (on_u or on_v))
         dist[i] = math.sqrt(f)
         foot[i, 0] = _home(u, reals[4], reals[2])
         foot[i, 1] = _home(v, reals[5], reals[3])

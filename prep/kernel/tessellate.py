@@ -410,10 +410,12 @@ def _fill_singular_normals(positions, tris, normals) -> np.ndarray:
 
 # --------------------------------------------------------------------------- measuring
 
-def distances(face, pts: np.ndarray, uvs: np.ndarray) -> np.ndarray | None:
+def distances(face, pts: np.ndarray, uvs: np.ndarray, close_guesses: bool = True) -> np.ndarray | None:
     """Distances (s,) float64 mm from points (s, 3) mm to the face's exact surface, given
     (s, 2) (u, v) guesses near their feet; None for a face without a surface
-    (tessellated-only input)."""
+    (tessellated-only input). `close_guesses` False: the guesses may lie far from the
+    feet (a nearest vertex's (u, v)), and feet on a surface bound go to OCCT's projector,
+    whose global search stands behind its Newton."""
     if not _has_geometry(face):
         return None
     if len(pts) == 0:
@@ -436,7 +438,7 @@ def distances(face, pts: np.ndarray, uvs: np.ndarray) -> np.ndarray | None:
         # 0.4 ms each through OCCT).
         u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
         dist, _, ok = geometry.project(ev, pts, uvs, float(np.abs(pts).max(initial=1.0)),
-                                       reach=((u0, u1), (v0, v1)))
+                                       reach=((u0, u1), (v0, v1)), bound_ok=close_guesses)
         out[ok] = dist[ok]
         todo = ~ok
     if not todo.any():
@@ -513,7 +515,7 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int, np.
         # land on the far side of a periodic surface where a triangle touches its seam.
         _, j = cKDTree(before.positions[mine]).query(pts)
         uvs = before.surface_uv[mine[j]]
-        d = distances(faces[f], pts, uvs)
+        d = distances(faces[f], pts, uvs, close_guesses=False)
         if d is not None and len(d):
             worst = max(worst, float(d.max()))
             if per_triangle is not None:
