@@ -41,6 +41,7 @@ def _nurbs():
 
 
 D2 = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+TWO_PI = 2.0 * math.pi
 
 
 # --------------------------------------------------------------------------- threads
@@ -81,7 +82,6 @@ def _chunked(kernel, fixed: tuple, arrays: tuple) -> tuple:
     if isinstance(parts[0], tuple):
         return tuple(np.concatenate([p[i] for p in parts]) for i in range(len(parts[0])))
     return np.concatenate(parts)
-TWO_PI = 2.0 * math.pi
 
 
 # --------------------------------------------------------------------------- packing OCCT's data
@@ -338,7 +338,7 @@ def project(ev: SurfaceEvaluator, points: np.ndarray, guess: np.ndarray, scale: 
     not converge is for the caller to project another way; so is a foot on a bound where
     not `bound_ok`: from a guess far from the foot, Newton can stop on a bound at a local
     minimum (measured on U_Joint_2's welded triangles, guessed from their nearest vertex:
-    1.34 mm there against 0.37 mm). `scale` (mm, the part's size)
+    1.34 mm reported where OCCT's projector gives 0.80 mm). `scale` (mm, the part's size)
     sets the tolerance: a foot that moves less than 1e-11 of it has converged.
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)

@@ -430,12 +430,13 @@ def distances(face, pts: np.ndarray, uvs: np.ndarray, close_guesses: bool = True
     if ev is not None and ev.compiled:
         # Newton from the interpolated (u, v) over all samples at once (tests/test_geometry.py
         # holds it to OCCT's projector below within 1e-6 mm); the points where it did not
-        # converge go to OCCT. A foot on a bound of the surface is kept: it is the closest
-        # point of the bounded surface, where OCCT's projector at times follows the end
-        # span's polynomial past the bound and so reports less than any point of the face
-        # is off (measured on the samples and 10 corpus files at 0.1 and 0.01 mm: the same
-        # meshes and deviations, and 30% less measuring time, bound feet having cost 0.2 to
-        # 0.4 ms each through OCCT).
+        # converge go to OCCT. With close guesses a foot on one bound of the surface is
+        # kept: it is the closest point of the bounded surface (OCCT's projector at times
+        # follows the end span's polynomial past the bound instead, and reports less than
+        # any point of the face is off); a foot in a corner goes to OCCT (nurbs.project_many).
+        # Measured on the trade-off sweep (bench/tradeoff.py, 73 settings): the same meshes
+        # and deviations, measuring 29.9 s -> 17.0 s, bound feet having cost 0.2 to 0.4 ms
+        # each through OCCT.
         u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
         dist, _, ok = geometry.project(ev, pts, uvs, float(np.abs(pts).max(initial=1.0)),
                                        reach=((u0, u1), (v0, v1)), bound_ok=close_guesses)
