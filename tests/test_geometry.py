@@ -412,3 +412,33 @@ def test_compiled_tie_flips_equal_numpy(monkeypatch):
             got[limit] = canonical.canonical_diagonals(uv, tris, rank, local)
         assert (got[0] != tris).any()  # ties were flipped
         assert np.array_equal(got[0], got[10 ** 9])
+
+
+def test_no_foot_at_a_pole_of_a_revolved_circle():
+    """A sphere made by revolving a whole circle (both directions periodic, so no bound
+    stops Newton): from a guess at the pole, where Su = 0 and the step vanishes, the kernel
+    must not report the pole as the foot of a point whose closest point lies beside it
+    (gmsh/model1.igs: 0.39 mm reported, 0.0006 mm in fact). It either converges to the
+    right distance or leaves the point to OCCT."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace
+    from OCP.Geom import Geom_Circle, Geom_SurfaceOfRevolution
+    from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir
+
+    r = 127.0
+    circle = Geom_Circle(gp_Ax2(gp_Pnt(0, 0, 0), gp_Dir(0, 1, 0), gp_Dir(0, 0, 1)), r)
+    surf = Geom_SurfaceOfRevolution(circle, gp_Ax1(gp_Pnt(0, 0, 0), gp_Dir(0, 0, 1)))
+    face = BRepBuilderAPI_MakeFace(surf, 0.0, 2 * math.pi, 0.0, math.pi / 2, 1e-7).Face()
+    ev = geometry.evaluator(face)
+    assert ev is not None and ev.kind == "revolution" and ev.periods[1] is not None
+    beside = np.array([[2.1, 0.003], [0.4, 0.002], [4.0, 0.004]])
+    s, su, sv = ev.d1(beside)
+    n = np.cross(su, sv)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    pts = s + 6e-4 * n
+    pole = ev.d1(np.array([[1.5708, 0.0]]))[0][0]
+    assert np.linalg.norm(pts - pole, axis=1).min() > 0.2  # the pole is no foot of these
+    dist, _, conv = geometry.project(ev, pts, np.tile([[1.5708, 0.0]], (3, 1)), 2 * r)
+    assert np.all(~conv | (np.abs(dist - 6e-4) <= DISTANCE_TOL_MM)), (dist, conv)
+    # And the measurement as a whole (OCCT behind the kernel) gets them right.
+    d = tessellate.distances(face, pts, np.tile([[1.5708, 0.0]], (3, 1)), close_guesses=False)
+    assert np.abs(d - 6e-4).max() <= DISTANCE_TOL_MM, d

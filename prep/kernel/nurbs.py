@@ -362,8 +362,17 @@ def _newton(ints, ku, kv, pw, vecs, reals, lo_u, hi_u, lo_v, hi_v, span_u, span_
                             + (cur[1, 2] * du + cur[2, 2] * dv) ** 2)
             # A Newton or Gauss-Newton step shorter than tol: r is normal to the surface to
             # within tol, and the step could not lower f in floating point (the line search
-            # below would halve it 40 times for nothing).
-            if mode < 2 and lin <= tol:
+            # below would halve it 40 times for nothing). Not where the metric of a free
+            # direction is degenerate (a pole: Su = 0 makes the step vanish without a foot
+            # there; measured on gmsh/model1.igs, a revolved sphere, 0.39 mm at the pole
+            # against 0.0006 mm beside it).
+            if fix_u:
+                sound = g > 0.0
+            elif fix_v:
+                sound = e > 0.0
+            else:
+                sound = e > 0.0 and g > 0.0 and e * g - ff * ff > 1e-12 * e * g
+            if mode < 2 and lin <= tol and sound:
                 return u, v, f, True
             if lin > 2.0 * rn + tol:
                 du *= (2.0 * rn + tol) / lin
