@@ -68,6 +68,42 @@ def _register_render(sub) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    words = sys.argv[1:] if argv is None else argv
+    if _will_convert(words):
+        # A conversion's worker starts first of all: it loads OCCT and the stages while
+        # this process parses the command line and the config and finds the files
+        # (measured: 0.2 to 0.3 s of a one-box command that the worker otherwise waited for).
+        from prep.jobs.worker import discard_prestarted, prestart
+
+        prestart()
+        try:
+            return _main(argv)
+        finally:
+            discard_prestarted()
+    return _main(argv)
+
+
+def _will_convert(words: list[str]) -> bool:
+    """Whether a command line, read before it is parsed, is a first conversion into its
+    output directory: `prep batch` or `prep nightly` with `-o OUT` where OUT has no cache
+    yet (or with --force). A rerun, whose files may all be cached, starts its worker only
+    when a file needs it: a worker started and killed unused costs a core a second."""
+    if words[:1] not in (["batch"], ["nightly"]) or "-h" in words or "--help" in words:
+        return False
+    from prep.jobs.cache import CACHE_DIR
+
+    out = None
+    for i, w in enumerate(words):
+        if w in ("-o", "--output") and i + 1 < len(words):
+            out = words[i + 1]
+        elif w.startswith("--output="):
+            out = w.split("=", 1)[1]
+        elif w.startswith("-o") and not w.startswith("--") and len(w) > 2:
+            out = w[2:]
+    return out is not None and ("--force" in words or not (Path(out) / CACHE_DIR).exists())
+
+
+def _main(argv: list[str] | None) -> int:
     args = build_parser().parse_args(argv)
     if args.command is None:
         build_parser().print_help(sys.stderr)

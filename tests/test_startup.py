@@ -61,6 +61,34 @@ def test_one_worker_loads_occt_once_for_every_file(converted):
     assert loads["OCP.OCP"] == 1 and loads["prep.pipeline"] == 1, (loads["OCP.OCP"], loads["prep.pipeline"])
 
 
+def test_workers_load_neither_numba_nor_scipy(converted):
+    # The compiled kernels are C (loaded in a millisecond), and the weld and re-measure of
+    # small parts numpy: a worker that loaded numba paid 0.9 s for it, scipy 0.3 s, on a
+    # conversion of the samples at 0.5 mm that needs neither.
+    _, loads = converted
+    assert loads["numba"] == 0 and loads["scipy"] == 0, (loads["numba"], loads["scipy"])
+
+
+@pytest.mark.parametrize("words, fresh, want", [
+    (["batch", "a.step", "-o", "OUT"], True, True),
+    (["batch", "a.step", "--output=OUT", "-q"], True, True),
+    (["batch", "a.step", "-oOUT"], True, True),
+    (["batch", "a.step", "-o", "OUT"], False, False),           # a rerun: its files may all be cached
+    (["batch", "a.step", "-o", "OUT", "--force"], False, True),
+    (["batch", "--help"], True, False),
+    (["nightly", "job.yaml"], True, False),                      # the output is in the YAML
+    (["nightly", "job.yaml", "-o", "OUT"], True, True),
+    (["report", "OUT"], True, False),
+])
+def test_worker_starts_at_entry_only_for_a_first_conversion(words, fresh, want, tmp_path):
+    from prep.cli import _will_convert
+
+    out = tmp_path / "out"
+    if not fresh:
+        (out / ".prep-cache").mkdir(parents=True)
+    assert _will_convert([str(out) if w == "OUT" else w.replace("OUT", str(out)) for w in words]) is want
+
+
 def test_stage_times_hold_no_load(converted):
     # A file's seconds are its stages' sum: before, the first file's held two seconds of
     # loading OCCT that no stage accounted for (and its "sew" the mesher's load), and the

@@ -101,6 +101,10 @@ def _run_batch(files, out_dir: Path, settings, *, jobs, progress, started, force
             progress(entry)
 
     dask = settings.jobs.executor == "dask" or bool(settings.jobs.scheduler)
+    if dask:  # the cluster converts: a local worker started at the command's entry has nothing to do
+        from prep.jobs.worker import discard_prestarted
+
+        discard_prestarted()
     todo = []
     pool = None
     try:

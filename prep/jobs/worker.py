@@ -73,8 +73,12 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
         # The sewing child (a fork) dies with this worker, not just with the guardian.
         os.register_at_fork(after_in_child=_die_with_parent)
     # Here, not at the top: the batch imports this module too, and must not load the
-    # stages (OCCT and the mesh stack) that only its workers run.
-    from prep.pipeline import run_task
+    # stages (OCCT and the mesh stack) that only its workers run. Loaded before the first
+    # task is read: a worker started at the command's entry (`prestart`) loads them while
+    # the batch reads its settings and finds its files.
+    from prep.pipeline import load_stages, run_task
+
+    load_stages()
 
     while True:
         try:
@@ -239,6 +243,20 @@ class Slot:
         self.released = False  # told to exit (`release`): takes no task more
         self.up = False  # its worker has said `UP`
 
+    def spawn(self) -> None:
+        """Start this slot's worker process, with no task yet. Raises OSError (or another
+        multiprocessing error) when it cannot be started."""
+        parent, child = self.ctx.Pipe()
+        # Not a daemon: a daemonic process may not fork the sewing child. run_batch
+        # stops every worker in its `finally`, so none outlives the batch.
+        main = threading.current_thread() is threading.main_thread()
+        proc = self.ctx.Process(target=worker_main, args=(child, os.getpid(), main), daemon=False)
+        try:
+            proc.start()
+        finally:
+            child.close()
+        self.proc, self.conn, self.up = proc, parent, False
+
     def start(self, task, timeout: float = float("inf")) -> None:
         """Send `task` to the worker (started first where there is none); `timeout` is the
         part timeout, which the worker's guardian holds it to. Raises OSError (or another
@@ -246,16 +264,7 @@ class Slot:
         if self.released:
             self.kill()  # it is exiting: a fresh one takes the task
         if self.proc is None or not self.proc.is_alive():
-            parent, child = self.ctx.Pipe()
-            # Not a daemon: a daemonic process may not fork the sewing child. run_batch
-            # stops every worker in its `finally`, so none outlives the batch.
-            main = threading.current_thread() is threading.main_thread()
-            proc = self.ctx.Process(target=worker_main, args=(child, os.getpid(), main), daemon=False)
-            try:
-                proc.start()
-            finally:
-                child.close()
-            self.proc, self.conn, self.up = proc, parent, False
+            self.spawn()
         self.conn.send((task, timeout))
         self.task = task
         self.started = time.monotonic()
@@ -334,6 +343,8 @@ class LocalPool:
         self.jobs, self.timeout, self.finish, self.started = max(1, jobs), timeout, finish, started
         self.keep = slots is not None
         self.slots: list[Slot] = list(slots or ())
+        if not self.keep and _PRESTARTED:
+            self.slots.append(_PRESTARTED.pop())  # started at the command's entry: this pool's now
         self.pending: deque = deque()
         # spawn: a forked child would inherit OCCT's global state and threads mid-flight.
         self._ctx = multiprocessing.get_context("spawn")
@@ -425,6 +436,35 @@ class LocalPool:
         if not self.keep:
             for slot in self.slots:
                 slot.stop()
+
+
+# The worker `prestart` started, until the first LocalPool takes it.
+_PRESTARTED: list[Slot] = []
+
+
+def prestart() -> None:
+    """Start one worker process now, at the command's entry, before it has read its
+    settings or found its files: the worker loads OCCT and the stages (a second or more)
+    while this process does that, and the first `LocalPool` takes it as its first slot.
+    `discard_prestarted` kills it where no pool took it (a usage error, every file cached,
+    a Dask run). A worker that cannot start here is started again, and its failure
+    reported, by the pool."""
+    if _PRESTARTED:
+        return
+    slot = Slot(multiprocessing.get_context("spawn"))
+    try:
+        slot.spawn()
+    except Exception:  # noqa: BLE001 - the pool tries again and reports why
+        slot.kill()
+        return
+    _PRESTARTED.append(slot)
+
+
+def discard_prestarted() -> None:
+    """Kill the prestarted worker if no pool took it: it holds nothing yet, so nothing
+    is lost, and the command does not wait for it to finish loading."""
+    while _PRESTARTED:
+        _PRESTARTED.pop().kill()
 
 
 def run_local(tasks: list[tuple], jobs: int, timeout: float, finish, started=None,

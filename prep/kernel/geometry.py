@@ -13,8 +13,9 @@ Covered: planes, cylinders, cones, spheres, tori, B-spline and Bezier surfaces (
 periodic too), surfaces of revolution and of linear extrusion whose basis curve is a line,
 circle, ellipse, B-spline or Bezier curve; trimmed surfaces through their basis. Anything
 else (offset surfaces, other basis curves) gives None and the caller keeps OCCT's per-point
-path. The closed forms are numpy here; the B-spline kinds run in `prep.kernel.nurbs`
-(compiled: why is written there).
+path, as it does for the B-spline kinds where the C extension was not built. The closed
+forms are numpy here; the B-spline kinds run in `prep.kernel.nurbs` (compiled: why is
+written there).
 """
 
 from __future__ import annotations
@@ -31,13 +32,7 @@ from OCP.GeomAbs import GeomAbs_CurveType as CT
 from OCP.GeomAbs import GeomAbs_SurfaceType as ST
 from OCP.GeomAdaptor import GeomAdaptor_Surface
 
-
-def _nurbs():
-    """prep.kernel.nurbs, imported at first use: numba takes about half a second to import,
-    which a part of planes and cylinders never needs."""
-    from prep.kernel import nurbs
-
-    return nurbs
+from prep.kernel import nurbs
 
 
 D2 = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -62,13 +57,12 @@ def threads() -> int:
 
 def _chunked(kernel, fixed: tuple, arrays: tuple) -> tuple:
     """kernel(*fixed, *arrays) over the rows of `arrays`, split across `threads()` threads:
-    the kernels are numba `nogil`, and each row's answer depends on that row alone, so the
+    the C kernels release the GIL, and each row's answer depends on that row alone, so the
     result is the same as one call's, bit for bit. Returns the kernel's outputs, rows
     concatenated.
 
-    Why threads and not numba's `parallel=True`: the kernels keep their compiled cache and
-    their scratch buffers per call, need no threading layer (this machine's numba has no
-    TBB, and GNU OpenMP is not fork-safe), and the count follows PREP_THREADS at run time."""
+    Why Python threads and not OpenMP in the kernels: GNU OpenMP is not fork-safe (the
+    sewing stage forks this process), and the count follows PREP_THREADS at run time."""
     k = len(arrays[0])
     n = min(threads(), k // THREADED_MIN_POINTS)
     if n <= 1:
@@ -109,14 +103,14 @@ def _pack_curve(adaptor):
     kind = adaptor.GetType()
     if kind == CT.GeomAbs_Line:
         ax = adaptor.Line().Position()
-        return (_nurbs().CURVE_LINE, 0, np.zeros(2), np.zeros((1, 1, 4)), (_vec(ax.Location()), _vec(ax.Direction()),
+        return (nurbs.CURVE_LINE, 0, np.zeros(2), np.zeros((1, 1, 4)), (_vec(ax.Location()), _vec(ax.Direction()),
                 np.zeros(3)), (0.0, 0.0), 0.0, 0.0)
     if kind in (CT.GeomAbs_Circle, CT.GeomAbs_Ellipse):
         circle = kind == CT.GeomAbs_Circle
         conic = adaptor.Circle() if circle else adaptor.Ellipse()
         ax = conic.Position()
         radii = (conic.Radius(), conic.Radius()) if circle else (conic.MajorRadius(), conic.MinorRadius())
-        return (_nurbs().CURVE_CONIC, 0, np.zeros(2), np.zeros((1, 1, 4)),
+        return (nurbs.CURVE_CONIC, 0, np.zeros(2), np.zeros((1, 1, 4)),
                 (_vec(ax.Location()), _vec(ax.XDirection()), _vec(ax.YDirection())), radii, 0.0, 0.0)
     if kind not in (CT.GeomAbs_BSplineCurve, CT.GeomAbs_BezierCurve):
         return None
@@ -134,7 +128,7 @@ def _pack_curve(adaptor):
     poles = np.array([curve.Pole(i).Coord() for i in range(1, n + 1)])
     weights = np.array([curve.Weight(i) for i in range(1, n + 1)]) if curve.IsRational() else np.ones(n)
     pw = _homogeneous(poles, weights)[:, None, :]
-    return (_nurbs().CURVE_BSPLINE, curve.Degree(), knots, pw, (), (0.0, 0.0), period, float(knots[curve.Degree()]))
+    return (nurbs.CURVE_BSPLINE, curve.Degree(), knots, pw, (), (0.0, 0.0), period, float(knots[curve.Degree()]))
 
 
 def _pack_bspline_surface(surf):
@@ -159,7 +153,7 @@ def _pack_bspline_surface(surf):
     weights = (np.array([[surf.Weight(i, j) for j in range(1, nv + 1)] for i in range(1, nu + 1)])
                if rational else np.ones((nu, nv)))
     bounds = ((float(ku[p]), float(ku[nu])), (float(kv[q]), float(kv[nv])))
-    ints = np.array([_nurbs().BSPLINE, p, q, 0, 0], dtype=np.int64)
+    ints = np.array([nurbs.BSPLINE, p, q, 0, 0], dtype=np.int64)
     reals = np.array([0.0, 0.0, tu, tv, bounds[0][0], bounds[1][0]])
     return ints, ku, kv, _homogeneous(poles, weights), reals, bounds, (tu or None, tv or None)
 
@@ -190,7 +184,7 @@ class SurfaceEvaluator:
         """(S, Su, Sv, Suu, Suv, Svv), each (k, 3), at (u, v) (k, 2)."""
         uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
         if self.compiled:
-            out = _chunked(_nurbs().d2_many, self._data, (uv,))
+            out = _chunked(nurbs.d2_many, self._data, (uv,))
             return tuple(out[:, i] for i in range(6))
         return _CLOSED[self.kind](self._data, uv[:, 0], uv[:, 1])
 
@@ -250,6 +244,8 @@ def surface_evaluator(adaptor) -> SurfaceEvaluator | None:
         surf = get()
         periods = (TWO_PI, TWO_PI if name == "torus" else None)
         return SurfaceEvaluator(name, bounds, periods, (_frame(surf.Position()), name, *radii(surf)))
+    if not nurbs.AVAILABLE:  # the extension was not built: OCCT's per-point path measures the rest
+        return None
     if kind in (ST.GeomAbs_BSplineSurface, ST.GeomAbs_BezierSurface):
         surf = adaptor.BSpline() if kind == ST.GeomAbs_BSplineSurface else adaptor.Bezier()
         ints, ku, kv, pw, reals, full, periods = _pack_bspline_surface(surf)
@@ -261,19 +257,19 @@ def surface_evaluator(adaptor) -> SurfaceEvaluator | None:
         return None
     ckind, degree, knots, pw, rows, radii, period, start = curve
     vecs = np.zeros((5, 3))  # rows as prep.kernel.nurbs reads them
-    if ckind == _nurbs().CURVE_LINE:
+    if ckind == nurbs.CURVE_LINE:
         vecs[4], vecs[2] = rows[0], rows[1]
-    elif ckind == _nurbs().CURVE_CONIC:
+    elif ckind == nurbs.CURVE_CONIC:
         vecs[4], vecs[2], vecs[3] = rows
         period, start = TWO_PI, 0.0
     if kind == ST.GeomAbs_SurfaceOfRevolution:
         ax = adaptor.AxeOfRevolution()
         vecs[0], vecs[1] = _vec(ax.Location()), _vec(ax.Direction())
-        name, kind_id, periods = "revolution", _nurbs().REVOLUTION, (TWO_PI, period or None)
+        name, kind_id, periods = "revolution", nurbs.REVOLUTION, (TWO_PI, period or None)
         reals = np.array([*radii, TWO_PI, period, 0.0, start])
     else:
         vecs[1] = _vec(adaptor.Direction())
-        name, kind_id, periods = "extrusion", _nurbs().EXTRUSION, (period or None, None)
+        name, kind_id, periods = "extrusion", nurbs.EXTRUSION, (period or None, None)
         reals = np.array([*radii, period, 0.0, start, 0.0])
     ints = np.array([kind_id, 0, 0, ckind, degree], dtype=np.int64)
     return SurfaceEvaluator(name, bounds, periods, (ints, knots, np.zeros(2), pw, vecs, reals))
@@ -357,5 +353,5 @@ def project(ev: SurfaceEvaluator, points: np.ndarray, guess: np.ndarray, scale: 
         if period:
             b[axis] = (-np.inf, np.inf)
     tol = 1e-11 * max(scale, 1e-3)
-    return _chunked(lambda *a: _nurbs().project_many(*ev._data, b, a[0], a[1], tol, max_iter, bool(bound_ok)),
+    return _chunked(lambda *a: nurbs.project_many(*ev._data, b, a[0], a[1], tol, max_iter, bool(bound_ok)),
                     (), (points, guess))

@@ -50,6 +50,7 @@ from prep.mesh.part import Part
 from prep.mesh.canonical import canonical_mesh
 from prep.mesh.subdivide import boundary_edges, split_edges, unique_edges
 from prep.mesh.edges import coincidence_eps, merge_coincident
+from prep.mesh.proximity import nearest, nearest_within
 
 log = logging.getLogger(__name__)
 
@@ -474,15 +475,12 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int, np.
     its triangle onto the exact edge, closer to the surface, and the bound would fail
     parts whose mesh in fact holds.
     """
-    from scipy.spatial import cKDTree
-
     m = len(after.triangles)
     if m == 0 or len(before.positions) == 0:
         return 0.0, 0, None if before.triangle_deviation is None else np.full(m, np.nan, dtype=np.float32)
     eps = coincidence_eps(before.positions)
     k = min(8, len(before.positions))
-    _, near = cKDTree(before.positions).query(after.positions, k=k, distance_upper_bound=eps)
-    near = near.reshape(len(after.positions), k)
+    near = nearest_within(before.positions, after.positions, eps, k)
     corners = after.triangles.reshape(-1)
     cand = near[corners]                                     # (3m, k), len(before) = none
     valid = cand < len(before.positions)
@@ -514,7 +512,7 @@ def remeasure_changed(faces, before: Part, after: Part) -> tuple[float, int, np.
         pts = np.concatenate([p[t].mean(axis=1), 0.5 * (p[t[:, [0, 1, 2]]] + p[t[:, [1, 2, 0]]]).reshape(-1, 3)])
         # The guess is the nearest vertex's own (u, v): averaging corners' (u, v) would
         # land on the far side of a periodic surface where a triangle touches its seam.
-        _, j = cKDTree(before.positions[mine]).query(pts)
+        _, j = nearest(before.positions[mine], pts)
         uvs = before.surface_uv[mine[j]]
         d = distances(faces[f], pts, uvs, close_guesses=False)
         if d is not None and len(d):

@@ -18,6 +18,8 @@ import math
 
 import numpy as np
 
+from prep.mesh import edge_kernel
+
 
 def local_positions(p: np.ndarray) -> np.ndarray:
     """(n, 3) float32: positions relative to the face's centre on a power-of-two grid of
@@ -84,12 +86,9 @@ def canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, loca
     tris = tris.copy()
     n = len(uv)
     q = local.astype(np.float64)
-    if len(tris) >= COMPILED_MIN_TRIANGLES:
-        from prep.mesh.edge_kernel import flip_ties_compiled
-
-        return flip_ties_compiled(np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(tris, dtype=np.int64),
-                                  np.ascontiguousarray(rank, dtype=np.int64), np.ascontiguousarray(q), passes,
-                                  COCIRCULAR, LENGTH_TIE)
+    if len(tris) >= COMPILED_MIN_TRIANGLES and edge_kernel.AVAILABLE:
+        return edge_kernel.flip_ties_compiled(uv, np.ascontiguousarray(tris, dtype=np.int64), rank, q, passes,
+                                              COCIRCULAR, LENGTH_TIE)
     for _ in range(passes):
         t = len(tris)
         a_all, b_all, c_all = tris.ravel(), tris[:, [1, 2, 0]].ravel(), tris[:, [2, 0, 1]].ravel()

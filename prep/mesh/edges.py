@@ -6,9 +6,10 @@ Out: a vertex label per position (vertices within a distance share one, `merge_c
      edges after merging (`edge_stats`: counts; `edge_segments`: where they are).
 Units: mm.
 
-Coincidence is found with a k-d tree (scipy's cKDTree), not by rounding to a grid: two
-points 1e-9 mm apart on either side of a rounding boundary would round apart. Used by the
-tessellation (conforming splits), by mesh healing and by the reports.
+Coincidence is found by distance (`prep.mesh.proximity`, or scipy's k-d tree for large
+parts), not by rounding to a grid: two points 1e-9 mm apart on either side of a rounding
+boundary would round apart. Used by the tessellation (conforming splits), by mesh healing
+and by the reports.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+
+from prep.mesh.proximity import close_pairs, components
+
 
 
 @dataclass(frozen=True)
@@ -37,15 +38,7 @@ def merge_coincident(positions: np.ndarray, tol_mm: float) -> np.ndarray:
     n = len(positions)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(positions).query_pairs(tol_mm, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    # Renumber by first appearance so the labels do not depend on scipy's ordering.
-    _, first = np.unique(comp, return_index=True)
-    order = np.argsort(first)
-    remap = np.empty(len(order), dtype=np.int64)
-    remap[order] = np.arange(len(order))
-    return remap[comp]
+    return components(n, close_pairs(positions, tol_mm))  # numbered by first appearance
 
 
 def edge_stats(positions: np.ndarray, triangles: np.ndarray, tol_mm: float) -> EdgeStats:

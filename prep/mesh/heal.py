@@ -18,11 +18,11 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from prep.mesh.edges import (coincidence_eps, edge_keys, label_stats,
                              merge_coincident)
 from prep.mesh.part import Part
+from prep.mesh.proximity import nearest
 
 
 # =========================================================================== mesh healing
@@ -188,16 +188,15 @@ class _Boundary:
     `dist` plus the chord sag (`BOUNDARY_SAG` of its length)."""
 
     def __init__(self, points: np.ndarray, dist: float):
-        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        self.tree = cKDTree(points) if len(points) else None
+        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.dist = float(dist)
 
     def near(self, q: np.ndarray, dist) -> np.ndarray:
         """(k,) bool: points q within `dist` (scalar or (k,)) of the samples."""
         dist = np.broadcast_to(np.asarray(dist, dtype=np.float64), (len(q),))
-        if self.tree is None or len(q) == 0:
+        if len(self.points) == 0 or len(q) == 0:
             return np.zeros(len(q), dtype=bool)
-        d, _ = self.tree.query(q, distance_upper_bound=float(dist.max()) * (1 + 1e-12))
+        d, _ = nearest(self.points, q, upper=float(dist.max()) * (1 + 1e-12))
         return d <= dist
 
     def edges(self, positions: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -316,6 +315,8 @@ def _zip_pass(part: Part, tol: float, eps: float, prot: np.ndarray, labels: np.n
     long_enough = np.flatnonzero(length > tol)
     if len(long_enough) == 0:
         return part, none, dev
+    from scipy.spatial import cKDTree  # here: a part without cracks never needs scipy
+
     hits = cKDTree(P[cand]).query_ball_point(0.5 * (pa[long_enough] + pb[long_enough]),
                                               length[long_enough] / 2 + tol)
     count = np.fromiter((len(h) for h in hits), dtype=np.int64, count=len(hits))
@@ -475,6 +476,8 @@ def _weld(part: Part, tolerance_mm: float, crease_deg: float, keep_uv_seams: boo
     cand = cand[~lab_prot[cand]]
     pairs = np.zeros((0, 2), dtype=np.int64)
     if len(cand) > 1 and tolerance_mm > eps:
+        from scipy.spatial import cKDTree  # here: a part without cracks never needs scipy
+
         found = cKDTree(lab_pos[cand]).query_pairs(tolerance_mm, output_type="ndarray")
         if len(found):
             pairs = cand[found]
@@ -796,7 +799,7 @@ def _ear_clip(P: np.ndarray, N: np.ndarray, ring: list[int]) -> np.ndarray | Non
 
 
 def _boundary_length(part: Part, labels: np.ndarray, boundary: _Boundary) -> float:
-    if len(part.triangles) == 0 or boundary.tree is None:
+    if len(part.triangles) == 0 or len(boundary.points) == 0:
         return 0.0
     tri, side = _open_half_edges(labels, part.triangles)
     a = part.triangles[tri, side]

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from prep.mesh import edge_kernel
+
 # Rotation that brings a triangle's marked edges to canonical places, by mark mask
 # (bit k = edge k, edge 0 = (v0, v1), edge 1 = (v1, v2), edge 2 = (v2, v0)).
 _ROTATION = np.array([0, 0, 1, 0, 2, 2, 1, 0])
@@ -24,8 +26,7 @@ _ROTATION = np.array([0, 0, 1, 0, 2, 2, 1, 0])
 
 # From this many triangles on, the edges come from a compiled bucket pass
 # (`prep.mesh.edge_kernel`): np.unique sorts 3m keys, which measured 0.9 s of a 7 s
-# conversion (wrenchnut.stp at 0.01 mm, 373 calls). Below it numpy is fast enough, and a
-# part of a few faces does not pay numba's import.
+# conversion (wrenchnut.stp at 0.01 mm, 373 calls). Below it numpy is fast enough.
 COMPILED_MIN_TRIANGLES = 2048
 
 
@@ -37,10 +38,8 @@ def unique_edges(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     if len(tris) == 0:
         return np.zeros((0, 2), dtype=np.int64), np.zeros((0, 3), dtype=np.int64)
-    if len(tris) >= COMPILED_MIN_TRIANGLES:
-        from prep.mesh.edge_kernel import unique_edges_compiled
-
-        edges, inverse = unique_edges_compiled(np.ascontiguousarray(tris, dtype=np.int64))
+    if len(tris) >= COMPILED_MIN_TRIANGLES and edge_kernel.AVAILABLE:
+        edges, inverse = edge_kernel.unique_edges_compiled(np.ascontiguousarray(tris, dtype=np.int64))
         return edges, inverse.reshape(-1, 3)
     e = np.stack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]], axis=1).reshape(-1, 2)
     lo, hi = e.min(axis=1).astype(np.int64), e.max(axis=1).astype(np.int64)

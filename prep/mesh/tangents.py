@@ -26,11 +26,10 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 
 from prep.mesh.part import Part
+from prep.mesh.proximity import components
 
 # The `tangent_source` names a material or config may pick (prep.config.settings validates them).
 SOURCES = ("atlas", "surface_u", "surface_v", "axis")
@@ -179,8 +178,7 @@ def _fan_components(edge_id, a, corner_a, corner_b, allowed) -> np.ndarray:
     rows = np.concatenate([corner_a[o], corner_b[o]])
     cols = np.concatenate([np.where(same_dir, corner_a[f], corner_b[f]),
                            np.where(same_dir, corner_b[f], corner_a[f])])
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_corners, n_corners))
-    return connected_components(graph, directed=False)[1]
+    return components(n_corners, np.stack([rows, cols], axis=1))
 
 
 # --------------------------------------------------------------------------- from texture coordinates

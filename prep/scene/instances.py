@@ -22,7 +22,7 @@ moved into place, so the file carries no instancing. Three stages, cheapest firs
   3. the check that decides: the symmetric Hausdorff distance, measured from vertices,
      triangle centroids and edge midpoints of each mesh to the other mesh's triangles
      (point to triangle, not point to vertex: exact closest points through a box
-     hierarchy, compiled with numba), must be within the smaller of the two tolerances,
+     hierarchy, compiled: `_closest.c`), must be within the smaller of the two tolerances,
      and every member triangle must have the colour and material of the prototype
      triangle nearest to it.
 Measured (tests/test_instances.py, a hex bolt at 0.05 mm): copies BRepMesh meshed alike
@@ -37,11 +37,17 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from prep.mesh.edges import edge_stats
+
+try:
+    from prep.scene import _closest
+except ImportError:  # not built: no geometric instancing (find_matches finds none)
+    _closest = None
+
+AVAILABLE = _closest is not None
 
 # Relative eigenvalue gap ((l[i+1] - l[i]) / l_max) below which two principal axes count as
 # undetermined and the rotation between them is searched instead of read off the axes.
@@ -82,8 +88,8 @@ class Match:
 
 
 # --------------------------------------------------------------------------- closest points
-# Exact closest points on a triangle mesh through a bounding-volume hierarchy, compiled with
-# numba (as prep.kernel.nurbs is). Not trimesh.proximity.closest_point: the trimesh in
+# Exact closest points on a triangle mesh through a bounding-volume hierarchy, the queries in
+# C (`prep/scene/_closest.c`, as prep.kernel.nurbs's are). Not trimesh.proximity.closest_point: the trimesh in
 # .venv needs rtree for its candidate search (not installed) and loops in Python per query
 # point. Not numpy over k-d tree candidates either (tried first): cylinder sides mesh into
 # long slivers whose centroids lie far from most of their points, so exact candidate sets
@@ -94,45 +100,9 @@ class Match:
 _LEAF = 2          # triangles (pieces) per leaf of the hierarchy: measured ~20 % faster than 4
 
 
-@njit(cache=True, nogil=True)
-def _closest_on_triangle(px, py, pz, tv):
-    """The closest point to (px, py, pz) on triangle tv ((3, 3): rows are the corners):
-    the plane's foot where it lies inside, else the nearest point of the three edges
-    (zero-area triangles are their edges)."""
-    ax, ay, az = tv[0, 0], tv[0, 1], tv[0, 2]
-    ux, uy, uz = tv[1, 0] - ax, tv[1, 1] - ay, tv[1, 2] - az
-    vx, vy, vz = tv[2, 0] - ax, tv[2, 1] - ay, tv[2, 2] - az
-    wx, wy, wz = px - ax, py - ay, pz - az
-    d00 = ux * ux + uy * uy + uz * uz
-    d01 = ux * vx + uy * vy + uz * vz
-    d11 = vx * vx + vy * vy + vz * vz
-    d1 = ux * wx + uy * wy + uz * wz
-    d2 = vx * wx + vy * wy + vz * wz
-    den = d00 * d11 - d01 * d01
-    if den > 1e-12 * d00 * d11 and den > 0.0:
-        s = (d11 * d1 - d01 * d2) / den
-        t = (d00 * d2 - d01 * d1) / den
-        if s >= 0.0 and t >= 0.0 and s + t <= 1.0:
-            return ax + s * ux + t * vx, ay + s * uy + t * vy, az + s * uz + t * vz
-    best = np.inf
-    bx, by, bz = ax, ay, az
-    for e in range(3):
-        sx, sy, sz = tv[e, 0], tv[e, 1], tv[e, 2]
-        ex, ey, ez = tv[(e + 1) % 3, 0] - sx, tv[(e + 1) % 3, 1] - sy, tv[(e + 1) % 3, 2] - sz
-        ee = ex * ex + ey * ey + ez * ez
-        f = 0.0
-        if ee > 0.0:
-            f = min(1.0, max(0.0, ((px - sx) * ex + (py - sy) * ey + (pz - sz) * ez) / ee))
-        qx, qy, qz = sx + f * ex, sy + f * ey, sz + f * ez
-        d = (qx - px) ** 2 + (qy - py) ** 2 + (qz - pz) ** 2
-        if d < best:
-            best, bx, by, bz = d, qx, qy, qz
-    return bx, by, bz
-
-
 def _build_tree(verts: np.ndarray):
     """Bounding-box hierarchy over triangles verts ((m, 3, 3) mm), built a level at a time
-    in numpy (compiled, it cost 7 s of compilation a process): every node of more than _LEAF triangles is
+    in numpy (compiled with numba, it cost 7 s of compilation a process): every node of more than _LEAF triangles is
     split at its median centroid along its longest centroid extent. Returns per node box
     lo, hi ((N, 3) mm), first child (N,) (the second is first + 1; -1 for a leaf), start
     and count (N,) into `order`, and `order` (m,), the triangle permutation."""
@@ -178,61 +148,6 @@ def _build_tree(verts: np.ndarray):
         lo[nodes] = np.minimum.reduceat(tri_lo, starts, axis=0)
         hi[nodes] = np.maximum.reduceat(tri_hi, starts, axis=0)
     return lo, hi, child[:n_nodes].copy(), start[:n_nodes].copy(), count[:n_nodes].copy(), order
-
-
-@njit(cache=True, nogil=True)
-def _box_d2(px, py, pz, lo, hi, nd):
-    dx = max(lo[nd, 0] - px, 0.0, px - hi[nd, 0])
-    dy = max(lo[nd, 1] - py, 0.0, py - hi[nd, 1])
-    dz = max(lo[nd, 2] - pz, 0.0, pz - hi[nd, 2])
-    return dx * dx + dy * dy + dz * dz
-
-
-@njit(cache=True, nogil=True)
-def _tree_closest(points, verts, lo, hi, child, start, count, order):
-    """Exact closest point on the triangles to each of points ((k, 3) mm): branch and bound,
-    nearer child first. Returns distance (k,) mm, triangle (k,), closest point (k, 3) mm."""
-    k = points.shape[0]
-    dist = np.empty(k)
-    tri = np.empty(k, np.int64)
-    foot = np.empty((k, 3))
-    stack = np.empty(256, np.int64)
-    bound = np.empty(256)
-    bt = 0
-    for i in range(k):
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        # Start from the previous point's triangle: samples come in mesh order, so it is
-        # usually near, and a tight first bound prunes most of the tree.
-        bx, by, bz = _closest_on_triangle(px, py, pz, verts[bt])
-        best = (bx - px) ** 2 + (by - py) ** 2 + (bz - pz) ** 2
-        stack[0], bound[0], top = 0, _box_d2(px, py, pz, lo, hi, 0), 1
-        while top > 0:
-            top -= 1
-            nd = stack[top]
-            if bound[top] >= best:
-                continue
-            c = child[nd]
-            if c < 0:
-                for ii in range(start[nd], start[nd] + count[nd]):
-                    t = order[ii]
-                    qx, qy, qz = _closest_on_triangle(px, py, pz, verts[t])
-                    d = (qx - px) ** 2 + (qy - py) ** 2 + (qz - pz) ** 2
-                    if d < best or (d == best and t < bt):   # ties to the lower index: deterministic
-                        best, bt, bx, by, bz = d, t, qx, qy, qz
-                continue
-            dl = _box_d2(px, py, pz, lo, hi, c)
-            dr = _box_d2(px, py, pz, lo, hi, c + 1)
-            near, far, dn, df = (c, c + 1, dl, dr) if dl <= dr else (c + 1, c, dr, dl)
-            if df < best:
-                stack[top], bound[top] = far, df
-                top += 1
-            if dn < best:
-                stack[top], bound[top] = near, dn
-                top += 1
-        dist[i] = math.sqrt(best)
-        tri[i] = bt
-        foot[i, 0], foot[i, 1], foot[i, 2] = bx, by, bz
-    return dist, tri, foot
 
 
 class _Triangles:
@@ -290,7 +205,10 @@ class _Triangles:
     def closest(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact closest points to p ((k, 3) float64, mm): (distance (k,) mm, triangle (k,)
         int64, closest point (k, 3) mm)."""
-        d, piece, foot = _tree_closest(np.ascontiguousarray(p, dtype=np.float64), self.pieces, *self.tree)
+        p = np.ascontiguousarray(p, dtype=np.float64).reshape(-1, 3)
+        d, piece, foot = np.empty(len(p)), np.empty(len(p), dtype=np.int64), np.empty((len(p), 3))
+        lo, hi, child, start, count, order = self.tree
+        _closest.closest(p, self.pieces, lo, hi, child, start, count, order, d, piece, foot)
         return d, self.piece_parent[piece], foot
 
 
@@ -673,6 +591,8 @@ def find_matches(parts, tolerances_mm, *, allow_mirror: bool = False, min_triang
         raise ValueError(f"{len(parts)} parts but {len(tolerances)} tolerances")
     if (tolerances <= 0.0).any() or not np.isfinite(tolerances).all():
         raise ValueError("tolerances_mm must be finite and > 0")
+    if not AVAILABLE:  # the C extension was not built: no exact check, so no match
+        return []
     shapes = [_Shape(part, tol) if part.n_triangles >= max(1, min_triangles) else None
               for part, tol in zip(parts, tolerances)]
     active = [i for i, s in enumerate(shapes) if s is not None and s.valid]
