@@ -19,13 +19,26 @@ from prep.mesh import proximity
 from prep.mesh.proximity import close_pairs, components, nearest, nearest_within
 
 
+@pytest.fixture(params=["numpy", "tree"])
+def path(request, monkeypatch):
+    """Both ways through prep.mesh.proximity: numpy (scipy not loaded, small inputs; the
+    test process has scipy loaded, so that is simulated) and scipy's tree (scipy loaded)."""
+    if request.param == "numpy":
+        monkeypatch.setattr(proximity, "_tree", lambda: None)
+        monkeypatch.setattr(proximity, "TREE_MIN_POINTS", 10**9)
+        monkeypatch.setattr(proximity, "BRUTE_MAX_PAIRS", 10**12)
+    else:
+        monkeypatch.setattr(proximity, "_tree", lambda: cKDTree)
+    return request.param
+
+
 def _scipy_pairs(p, r):
     pairs = cKDTree(p).query_pairs(r, output_type="ndarray").reshape(-1, 2)
     return pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))]
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_close_pairs_are_the_k_d_trees(seed):
+def test_close_pairs_are_the_k_d_trees(seed, path):
     rng = np.random.default_rng(seed)
     for _ in range(12):
         n, d = int(rng.integers(2, 3000)), int(rng.integers(1, 4))
@@ -39,7 +52,7 @@ def test_close_pairs_are_the_k_d_trees(seed):
         assert np.array_equal(close_pairs(p, r), _scipy_pairs(p, r)), (n, d, r)
 
 
-def test_close_pairs_across_cell_boundaries():
+def test_close_pairs_across_cell_boundaries(path):
     # Pairs that straddle a cell boundary along one, two or three axes at once: the
     # shifted grids must find each.
     r = 1e-3
@@ -51,13 +64,13 @@ def test_close_pairs_across_cell_boundaries():
     assert np.array_equal(close_pairs(p, r), _scipy_pairs(p, r))
 
 
-def test_close_pairs_ignore_non_finite_points():
+def test_close_pairs_ignore_non_finite_points(path):
     p = np.array([[0.0, 0, 0], [np.nan, 0, 0], [1e-12, 0, 0], [np.inf, 1, 1], [np.inf, 1, 1]])
     assert close_pairs(p, 1e-9).tolist() == [[0, 2]]
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_nearest_is_the_k_d_trees(seed):
+def test_nearest_is_the_k_d_trees(seed, path):
     rng = np.random.default_rng(seed)
     for _ in range(10):
         n, q = int(rng.integers(1, 2000)), int(rng.integers(1, 1500))
@@ -72,6 +85,20 @@ def test_nearest_is_the_k_d_trees(seed):
         for r, k in ((1e-5, 1), (0.3, 4), (2.0, 8)):
             _, ref = tree.query(queries, k=k, distance_upper_bound=r)
             assert np.array_equal(nearest_within(pts, queries, r, k), np.asarray(ref).reshape(q, k)), (r, k)
+
+
+def test_nearest_breaks_ties_by_index_both_ways(path):
+    # Equally near points (an edge's midpoint and its two ends, a grid's cell centre and
+    # its four corners): the lowest index, whichever way the search went, so that a part's
+    # output does not depend on whether scipy happened to be loaded.
+    grid = np.array([[x, y, 0.0] for x in range(5) for y in range(5)])[::-1].copy()
+    centres = np.array([[x + 0.5, y + 0.5, 0.0] for x in range(4) for y in range(4)])
+    d, i = nearest(grid, centres)
+    dist = np.linalg.norm(centres[:, None] - grid[None], axis=2)
+    want = np.array([np.flatnonzero(row == row.min()).min() for row in dist])
+    assert np.array_equal(i, want) and np.allclose(d, dist.min(axis=1))
+    within = nearest_within(grid, centres, 0.8, 4)
+    assert np.array_equal(within, np.sort(np.argsort(dist, axis=1, kind="stable")[:, :4], axis=1))
 
 
 def test_large_inputs_go_to_the_tree_and_give_the_same():

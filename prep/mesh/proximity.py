@@ -12,10 +12,12 @@ Out: `close_pairs`: the pairs (k, 2) int64, i < j, of points within r of each ot
 
 Why by hand: scipy's k-d tree and graph search did this, but importing scipy costs every
 worker process 0.3 s (measured on the one-box `prep batch`: a fifth of the command), and
-the vertex weld and the healing's re-measure that need them run on every part. So small
-inputs are done here in numpy, and large ones (TREE_MIN_POINTS, BRUTE_MAX_PAIRS) still go
-to scipy's tree, which is faster there (measured 0.11 s against numpy's 0.16 s for the
-pairs of 50 k points, 0.12 s against 0.33 s at 100 k) and then worth its import.
+the vertex weld and the healing's re-measure that need them run on every part. The tree
+is faster at every size (pairs of 5 k points: 11 ms against numpy's 16; 50 k: 0.11 s
+against 0.16 s; 100 k: 0.12 s against 0.33 s), so numpy stands in only while scipy is not
+loaded yet and the input is small (TREE_MIN_POINTS, BRUTE_MAX_PAIRS): a small part's
+process then never imports it, and a process that has it loses nothing. Both ways give
+the same arrays: the pairs sorted, the nearest point the lowest index of equally near ones.
 
 The pairs come from hashed grids, not from rounding to one grid: two points 1e-9 mm apart
 on either side of a cell boundary would fall apart in one grid. With cells of side
@@ -27,14 +29,34 @@ test removes.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
-# From this many points on, `close_pairs` and `nearest_within` use scipy's k-d tree.
-TREE_MIN_POINTS = 50_000
-# Up to this many point-query pairs `nearest` measures every pair (in chunks of
-# CHUNK_PAIRS, 24 MB of differences); beyond it, scipy's k-d tree.
-BRUTE_MAX_PAIRS = 1 << 24
-CHUNK_PAIRS = 1 << 20
+# From this many points on, `close_pairs` and `nearest_within` use scipy's k-d tree
+# (about 0.1 s of numpy's extra time per call there, against the import's 0.3 s once).
+TREE_MIN_POINTS = 20_000
+# Up to this many point-query pairs `nearest` measures every pair (3 ms; beyond it the
+# tree: measured 5 s more healing over the trade-off sweep with 2^24, when open parts'
+# boundary tests measured millions of pairs per call), in chunks of CHUNK_PAIRS.
+BRUTE_MAX_PAIRS = 1 << 18
+CHUNK_PAIRS = 1 << 16
+
+
+def _tree():
+    """scipy's cKDTree where it is the one to use: scipy is loaded already (its import is
+    paid) or `None`; the callers then go by size."""
+    if "scipy.spatial" in sys.modules:
+        from scipy.spatial import cKDTree
+
+        return cKDTree
+    return None
+
+
+def _import_tree():
+    from scipy.spatial import cKDTree
+
+    return cKDTree
 
 # Odd 64-bit multipliers for the cell hash (any odd constants that mix the bits).
 _HASH = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
@@ -50,16 +72,15 @@ def close_pairs(points: np.ndarray, r: float) -> np.ndarray:
     n, d = p.shape
     if d > 3:
         raise ValueError(f"close_pairs: {d}-dimensional points (3 at most)")
-    if n >= TREE_MIN_POINTS:
-        from scipy.spatial import cKDTree
-
-        pairs = cKDTree(p).query_pairs(r, output_type="ndarray").astype(np.int64).reshape(-1, 2)
-        return pairs[np.argsort(pairs[:, 0] * n + pairs[:, 1])]
     finite = np.isfinite(p).all(axis=1)
     if not finite.all():  # no distance to a NaN or an infinity is <= r
         keep = np.flatnonzero(finite)
         sub = close_pairs(p[keep], r)
         return keep[sub]
+    tree = _tree() or (_import_tree() if n >= TREE_MIN_POINTS else None)
+    if tree is not None:
+        pairs = tree(p).query_pairs(r, output_type="ndarray").astype(np.int64).reshape(-1, 2)
+        return pairs[np.argsort(pairs[:, 0] * n + pairs[:, 1])]
     lo = p.min(axis=0)
     q = p - lo
     extent = float(q.max(initial=0.0))
@@ -130,11 +151,17 @@ def nearest(points: np.ndarray, queries: np.ndarray, upper: float = np.inf) -> t
         return np.full(k, np.inf), np.full(k, n, dtype=np.int64)
     points = points.reshape(n, -1)
     queries = queries.reshape(k, -1)
-    if n * k > BRUTE_MAX_PAIRS:
-        from scipy.spatial import cKDTree
-
-        d, i = cKDTree(points).query(queries, distance_upper_bound=upper)
-        return d, i.astype(np.int64)
+    tree = _tree() or (_import_tree() if n * k > BRUTE_MAX_PAIRS else None)
+    if tree is not None:
+        # The few nearest, so that of equally near points the lowest index is taken (the
+        # tree's own order among them is its traversal's), as below.
+        m = min(4, n)
+        d, i = tree(points).query(queries, k=m, distance_upper_bound=upper)
+        d, i = d.reshape(k, m), i.reshape(k, m)
+        tie = d == d[:, :1]
+        best = np.where(tie, i, n + 1).min(axis=1)
+        best[~np.isfinite(d[:, 0])] = n
+        return d[:, 0].copy(), best.astype(np.int64)
     step = max(1, CHUNK_PAIRS // n)
     d = np.empty(k)
     idx = np.empty(k, dtype=np.int64)
@@ -155,15 +182,19 @@ def nearest_within(points: np.ndarray, queries: np.ndarray, r: float, k: int) ->
     points = np.asarray(points, dtype=np.float64).reshape(len(points), -1)
     queries = np.asarray(queries, dtype=np.float64).reshape(len(queries), -1)
     n, q = len(points), len(queries)
-    if n + q >= TREE_MIN_POINTS:
-        from scipy.spatial import cKDTree
-
-        _, i = cKDTree(points).query(queries, k=k, distance_upper_bound=r)
-        return np.asarray(i, dtype=np.int64).reshape(q, k)
+    tree = _tree() or (_import_tree() if n + q >= TREE_MIN_POINTS else None)
+    if tree is not None:
+        # All within r (not just the tree's k nearest, whose order among equally near
+        # ones is its own), then ordered as below.
+        found = tree(points).query_ball_point(queries, r, return_sorted=False)
+        counts = np.fromiter((len(f) for f in found), dtype=np.int64, count=q)
+        a = np.repeat(np.arange(q), counts)
+        b = np.fromiter((j for f in found for j in f), dtype=np.int64, count=int(counts.sum()))
+    else:
+        pairs = close_pairs(np.concatenate([points, queries]), r)
+        cross = (pairs[:, 0] < n) & (pairs[:, 1] >= n)
+        b, a = pairs[cross, 0], pairs[cross, 1] - n
     out = np.full((q, k), n, dtype=np.int64)
-    pairs = close_pairs(np.concatenate([points, queries]), r)
-    cross = (pairs[:, 0] < n) & (pairs[:, 1] >= n)
-    b, a = pairs[cross, 0], pairs[cross, 1] - n
     d2 = ((points[b] - queries[a]) ** 2).sum(axis=1)
     order = np.lexsort((b, d2, a))
     a, b = a[order], b[order]
