@@ -24,11 +24,9 @@ def path(request, monkeypatch):
     """Both ways through prep.mesh.proximity: numpy (scipy not loaded, small inputs; the
     test process has scipy loaded, so that is simulated) and scipy's tree (scipy loaded)."""
     if request.param == "numpy":
-        monkeypatch.setattr(proximity, "_tree", lambda: None)
-        monkeypatch.setattr(proximity, "TREE_MIN_POINTS", 10**9)
-        monkeypatch.setattr(proximity, "BRUTE_MAX_PAIRS", 10**12)
+        monkeypatch.setattr(proximity, "_tree", lambda large: None)
     else:
-        monkeypatch.setattr(proximity, "_tree", lambda: cKDTree)
+        monkeypatch.setattr(proximity, "_tree", lambda large: cKDTree)
     return request.param
 
 

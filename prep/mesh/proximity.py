@@ -43,17 +43,11 @@ BRUTE_MAX_PAIRS = 1 << 18
 CHUNK_PAIRS = 1 << 16
 
 
-def _tree():
-    """scipy's cKDTree where it is the one to use: scipy is loaded already (its import is
-    paid) or `None`; the callers then go by size."""
-    if "scipy.spatial" in sys.modules:
-        from scipy.spatial import cKDTree
-
-        return cKDTree
-    return None
-
-
-def _import_tree():
+def _tree(large: bool):
+    """scipy's cKDTree where it is the one to use, else None (numpy): the input is `large`,
+    or scipy is loaded already (its import paid)."""
+    if not (large or "scipy.spatial" in sys.modules):
+        return None
     from scipy.spatial import cKDTree
 
     return cKDTree
@@ -77,7 +71,7 @@ def close_pairs(points: np.ndarray, r: float) -> np.ndarray:
         keep = np.flatnonzero(finite)
         sub = close_pairs(p[keep], r)
         return keep[sub]
-    tree = _tree() or (_import_tree() if n >= TREE_MIN_POINTS else None)
+    tree = _tree(n >= TREE_MIN_POINTS)
     if tree is not None:
         pairs = tree(p).query_pairs(r, output_type="ndarray").astype(np.int64).reshape(-1, 2)
         return pairs[np.argsort(pairs[:, 0] * n + pairs[:, 1])]
@@ -151,7 +145,7 @@ def nearest(points: np.ndarray, queries: np.ndarray, upper: float = np.inf) -> t
         return np.full(k, np.inf), np.full(k, n, dtype=np.int64)
     points = points.reshape(n, -1)
     queries = queries.reshape(k, -1)
-    tree = _tree() or (_import_tree() if n * k > BRUTE_MAX_PAIRS else None)
+    tree = _tree(n * k > BRUTE_MAX_PAIRS)
     if tree is not None:
         # The few nearest, so that of equally near points the lowest index is taken (the
         # tree's own order among them is its traversal's), as below.
@@ -182,7 +176,7 @@ def nearest_within(points: np.ndarray, queries: np.ndarray, r: float, k: int) ->
     points = np.asarray(points, dtype=np.float64).reshape(len(points), -1)
     queries = np.asarray(queries, dtype=np.float64).reshape(len(queries), -1)
     n, q = len(points), len(queries)
-    tree = _tree() or (_import_tree() if n + q >= TREE_MIN_POINTS else None)
+    tree = _tree(n + q >= TREE_MIN_POINTS)
     if tree is not None:
         # All within r (not just the tree's k nearest, whose order among equally near
         # ones is its own), then ordered as below.
