@@ -215,6 +215,11 @@ def test_the_part_timeout_holds_while_the_batch_is_stopped(tmp_path):
     proc = _start(["batch", str(WHEELS), "-o", str(tmp_path / "out"), *SLOW, "-q", "--part-timeout", "2"], tmp_path)
     workers = _wait_for(lambda: _workers(proc.pid), 30)
     assert workers
+    # The worker starts at the command's entry (prep.jobs.worker.prestart), before the
+    # batch has sent it the file; once it has OCCT loaded (a second), the batch has sent
+    # it (a few tenths of a second after its start). The part's time runs from the send.
+    assert _wait_for(lambda: _has_loaded(workers[0], b"OCP"), 120)
+    time.sleep(0.5)
     t0 = time.monotonic()
     os.kill(proc.pid, signal.SIGSTOP)
     try:
@@ -471,7 +476,9 @@ def test_a_killed_gzip_read_leaves_no_copy(tmp_path):
 def test_a_second_batch_into_the_same_out_is_refused(tmp_path):
     out = tmp_path / "out"
     first = _start(["batch", str(WHEELS), "-o", str(out), "--tolerance", "0.2", "-q"], tmp_path)
-    assert _wait_for(lambda: _workers(first.pid), 30)
+    # Its worker starts before it claims OUT (prep.jobs.worker.prestart): wait for the
+    # claim, then for the worker that converts under it.
+    assert _wait_for(lambda: (out / ".prep-lock").exists() and _workers(first.pid), 30)
     code, err = _run(["batch", str(PANEL), "-o", str(out), "--tolerance", COARSE, "-q"], tmp_path)
     assert code == EXIT_USAGE
     line = _one_error_line(err)

@@ -61,12 +61,18 @@ def test_one_worker_loads_occt_once_for_every_file(converted):
     assert loads["OCP.OCP"] == 1 and loads["prep.pipeline"] == 1, (loads["OCP.OCP"], loads["prep.pipeline"])
 
 
-def test_workers_load_neither_numba_nor_scipy(converted):
-    # The compiled kernels are C (loaded in a millisecond), and the weld and re-measure of
-    # small parts numpy: a worker that loaded numba paid 0.9 s for it, scipy 0.3 s, on a
-    # conversion of the samples at 0.5 mm that needs neither.
+def test_workers_load_neither_numba_nor_scipy(converted, tmp_path):
+    # The compiled kernels are C (loaded in a millisecond): no process of the samples'
+    # conversion loads numba, which cost a worker 0.9 s. The weld and re-measure of small
+    # parts are numpy (prep.mesh.proximity): converting the two small closed samples loads
+    # no scipy either (0.3 s); the open ones' boundary tests and the wheel assembly's weld
+    # are large enough to take scipy's tree.
     _, loads = converted
-    assert loads["numba"] == 0 and loads["scipy"] == 0, (loads["numba"], loads["scipy"])
+    assert loads["numba"] == 0, loads["numba"]
+    rc, _, err, loads = _imported(["batch", str(SAMPLES / "rim.step"), str(SAMPLES / "gearbox.step"), "-o",
+                                   str(tmp_path / "closed"), "--tolerance", "0.5", "-q"], tmp_path)
+    assert rc == 0, err
+    assert loads["scipy"] == 0 and loads["numba"] == 0, (loads["scipy"], loads["numba"])
 
 
 @pytest.mark.parametrize("words, fresh, want", [

@@ -87,14 +87,17 @@ def worker_main(conn, batch_pid: int | None = None, die_with_batch: bool = False
             _exit_now()  # the parent is gone (a Dask worker shut down): nothing left to do
         if message is None:
             _exit_now()
-        task, timeout = message
+        # `sent`: when the batch sent it (CLOCK_MONOTONIC, one clock for every process),
+        # from which the batch times the part too: a task that waited in the pipe while
+        # this worker loaded the stages has had that time already.
+        task, timeout, sent = message
         limit_memory(task[2].jobs.memory_limit_mb)
         # The compiled kernels' threads (prep.kernel.geometry.threads): this worker's share
         # of the cores, so that `jobs` workers do not each take them all.
         cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
         os.environ["PREP_THREADS"] = str(max(1, cores // max(1, task[2].jobs.jobs)))
         if deadline is not None:
-            deadline.set(time.monotonic() + timeout + PART_TIMEOUT_GRACE_S)
+            deadline.set(sent + timeout + PART_TIMEOUT_GRACE_S)
         try:
             entry = run_task(*task)
         except MemoryError:  # raised outside convert_file's own handler (while reporting)
@@ -265,9 +268,9 @@ class Slot:
             self.kill()  # it is exiting: a fresh one takes the task
         if self.proc is None or not self.proc.is_alive():
             self.spawn()
-        self.conn.send((task, timeout))
-        self.task = task
         self.started = time.monotonic()
+        self.conn.send((task, timeout, self.started))
+        self.task = task
 
     def kill(self) -> None:
         if self.proc is not None:
