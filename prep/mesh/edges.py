@@ -21,7 +21,6 @@ import numpy as np
 from prep.mesh.proximity import close_pairs, components
 
 
-
 @dataclass(frozen=True)
 class EdgeStats:
     """open_edges: edges used by one triangle; open_length_mm: their total length;

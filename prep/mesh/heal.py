@@ -22,7 +22,7 @@ import numpy as np
 from prep.mesh.edges import (coincidence_eps, edge_keys, label_stats,
                              merge_coincident)
 from prep.mesh.part import Part
-from prep.mesh.proximity import nearest
+from prep.mesh.proximity import NearestPoints
 
 
 # =========================================================================== mesh healing
@@ -189,6 +189,7 @@ class _Boundary:
 
     def __init__(self, points: np.ndarray, dist: float):
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self._nearest = NearestPoints(self.points)  # its tree, where one is built, serves every call
         self.dist = float(dist)
 
     def near(self, q: np.ndarray, dist) -> np.ndarray:
@@ -196,7 +197,7 @@ class _Boundary:
         dist = np.broadcast_to(np.asarray(dist, dtype=np.float64), (len(q),))
         if len(self.points) == 0 or len(q) == 0:
             return np.zeros(len(q), dtype=bool)
-        d, _ = nearest(self.points, q, upper=float(dist.max()) * (1 + 1e-12))
+        d, _ = self._nearest.query(q, upper=float(dist.max()) * (1 + 1e-12))
         return d <= dist
 
     def edges(self, positions: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

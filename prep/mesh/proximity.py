@@ -138,35 +138,51 @@ def nearest(points: np.ndarray, queries: np.ndarray, upper: float = np.inf) -> t
     """Each query's nearest point: (distance (k,), index (k,) int64), or (inf, n) where none
     lies within `upper` (strictly nearer than it, as cKDTree.query's distance_upper_bound).
     Of points at the same distance the one of the lowest index."""
-    points = np.asarray(points, dtype=np.float64)
-    queries = np.asarray(queries, dtype=np.float64)
-    n, k = len(points), len(queries)
-    if n == 0 or k == 0:
-        return np.full(k, np.inf), np.full(k, n, dtype=np.int64)
-    points = points.reshape(n, -1)
-    queries = queries.reshape(k, -1)
-    tree = _tree(n * k > BRUTE_MAX_PAIRS)
-    if tree is not None:
-        # The few nearest, so that of equally near points the lowest index is taken (the
-        # tree's own order among them is its traversal's), as below.
-        m = min(4, n)
-        d, i = tree(points).query(queries, k=m, distance_upper_bound=upper)
-        d, i = d.reshape(k, m), i.reshape(k, m)
-        tie = d == d[:, :1]
-        best = np.where(tie, i, n + 1).min(axis=1)
-        best[~np.isfinite(d[:, 0])] = n
-        return d[:, 0].copy(), best.astype(np.int64)
-    step = max(1, CHUNK_PAIRS // n)
-    d = np.empty(k)
-    idx = np.empty(k, dtype=np.int64)
-    for s in range(0, k, step):
-        d2 = ((queries[s:s + step, None, :] - points[None]) ** 2).sum(axis=2)
-        j = d2.argmin(axis=1)
-        idx[s:s + step] = j
-        d[s:s + step] = np.sqrt(d2[np.arange(len(j)), j])
-    far = ~(d < upper)
-    d[far], idx[far] = np.inf, n
-    return d, idx
+    return NearestPoints(points).query(queries, upper)
+
+
+class NearestPoints:
+    """`nearest` over one point set (n, d) for many calls: a k-d tree, where a call takes
+    one, is built at the first such call and kept."""
+
+    def __init__(self, points: np.ndarray):
+        points = np.asarray(points, dtype=np.float64)
+        self.points = points.reshape(len(points), -1) if len(points) else points.reshape(0, 3)
+        self._tree = None
+
+    def query(self, queries: np.ndarray, upper: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """`nearest(self.points, queries, upper)`."""
+        points = self.points
+        queries = np.asarray(queries, dtype=np.float64)
+        n, k = len(points), len(queries)
+        if n == 0 or k == 0:
+            return np.full(k, np.inf), np.full(k, n, dtype=np.int64)
+        queries = queries.reshape(k, -1)
+        tree = self._tree
+        if tree is None:
+            kind = _tree(n * k > BRUTE_MAX_PAIRS)
+            tree = self._tree = kind(points) if kind is not None else None
+        if tree is not None:
+            # The few nearest, so that of equally near points the lowest index is taken
+            # (the tree's own order among them is its traversal's), as below.
+            m = min(4, n)
+            d, i = tree.query(queries, k=m, distance_upper_bound=upper)
+            d, i = d.reshape(k, m), i.reshape(k, m)
+            tie = d == d[:, :1]
+            best = np.where(tie, i, n + 1).min(axis=1)
+            best[~np.isfinite(d[:, 0])] = n
+            return d[:, 0].copy(), best.astype(np.int64)
+        step = max(1, CHUNK_PAIRS // n)
+        d = np.empty(k)
+        idx = np.empty(k, dtype=np.int64)
+        for s in range(0, k, step):
+            d2 = ((queries[s:s + step, None, :] - points[None]) ** 2).sum(axis=2)
+            j = d2.argmin(axis=1)
+            idx[s:s + step] = j
+            d[s:s + step] = np.sqrt(d2[np.arange(len(j)), j])
+        far = ~(d < upper)
+        d[far], idx[far] = np.inf, n
+        return d, idx
 
 
 def nearest_within(points: np.ndarray, queries: np.ndarray, r: float, k: int) -> np.ndarray:
