@@ -183,3 +183,74 @@ def test_report_gives_n_over_ideal_of_a_cylinder_in_closed_form(tmp_path):
     off = prep.convert(step, chord_tolerance_mm=TOL).report
     assert off.meshes[0].ideal_triangles is None and off.meshes[0].n_over_ideal is None
     assert off.seconds_by_stage.ideal == 0.0
+
+
+# ------------------------------------------------------------------ corpus faces the stage once left alone
+
+def _corpus_pair(rel: str, tol: float):
+    """(prototype, Part, MeshReport) of a corpus file meshed with the stage off and on, each
+    from its own fresh read (meshing stores the triangulation on the shape)."""
+    from conftest import CORPUS, corpus_missing, proto_from_file
+
+    from prep.kernel.tessellate import MeshSettings, mesh_prototype
+
+    if corpus_missing():
+        pytest.skip(corpus_missing())
+    out = []
+    for optimize in (False, True):
+        proto = proto_from_file(CORPUS / rel)
+        part, rep = mesh_prototype(proto, MeshSettings(chord_tolerance_mm=tol, optimize=optimize))
+        out.append((proto, part, rep))
+    return out
+
+
+def _facing(part) -> np.ndarray:
+    t = part.triangles
+    g = np.cross(part.positions[t[:, 1]] - part.positions[t[:, 0]], part.positions[t[:, 2]] - part.positions[t[:, 0]])
+    return np.einsum("ij,ij->i", g, part.normals[t].astype(np.float64).sum(axis=1))
+
+
+def _tri_set(part, mask) -> set:
+    """Triangles as frozensets of corner positions, with their face."""
+    p, t, f = part.positions, part.triangles[mask], part.triangle_face[mask]
+    return {(int(fi), frozenset(map(tuple, p[ti].tolist()))) for ti, fi in zip(t, f)}
+
+
+def _assert_sound(off, on, tol):
+    (_, a, _), (proto, b, rep) = off, on
+    assert rep.guarantee == "met", (rep.guarantee, rep.message)
+    assert rep.max_deviation_mm <= tol and np.nanmax(b.triangle_deviation) <= tol
+    d = independent_deviation(proto, b, n=1500, seed=3)
+    assert float(np.nanmax(d)) <= tol * 1.001
+    sa = edge_stats(a.positions, a.triangles, coincidence_eps(a.positions))
+    sb = edge_stats(b.positions, b.triangles, coincidence_eps(b.positions))
+    assert (sb.open_edges, sb.non_manifold_edges) == (sa.open_edges, sa.non_manifold_edges)
+    assert sb.open_length_mm == pytest.approx(sa.open_length_mm, rel=1e-9, abs=1e-9)
+
+
+def test_brepmesh_folds_stay_and_the_rest_of_their_faces_is_simplified():
+    # wrenchnut.stp's thread B-splines come out of BRepMesh with 16 to 25 folded triangles a
+    # face (facing against the exact normals). The stage used to leave such faces whole
+    # (8,400 of the part's 11,214 triangles at 0.1 mm); now it locks the folds' corners,
+    # keeps them as they are and simplifies around them. Measured: 11,214 -> 6,692.
+    off, on = _corpus_pair("gmsh/wrenchnut.stp", TOL)
+    a, b = off[1], on[1]
+    print(f"\nwrenchnut: {a.n_triangles} -> {b.n_triangles}")
+    assert b.n_triangles <= 0.7 * a.n_triangles
+    folds_a = _facing(a) <= 0
+    assert folds_a.sum() > 0  # the case under test is there
+    assert _tri_set(a, folds_a) <= _tri_set(b, np.ones(b.n_triangles, dtype=bool))
+    assert (_facing(b) <= 0).sum() == folds_a.sum()
+    _assert_sound(off, on, TOL)
+
+
+def test_second_pass_coarsens_faces_the_locks_could_not_mend():
+    # cornetta.stp at 1 mm: long B-spline strips whose first candidate (1,218 -> 30
+    # triangles) fails under most of what it removed; locking left nothing to collapse,
+    # the second pass's smaller targets do. Measured: 10,554 -> 4,968 (7,014 with the
+    # first pass alone).
+    off, on = _corpus_pair("occt/bug27693_cornetta-step.stp", 1.0)
+    a, b = off[1], on[1]
+    print(f"\ncornetta at 1 mm: {a.n_triangles} -> {b.n_triangles}")
+    assert b.n_triangles <= 0.55 * a.n_triangles
+    _assert_sound(off, on, 1.0)

@@ -493,3 +493,22 @@ def test_area_check_flags_a_mesh_over_a_hole():
     assert hit[0] == 0 and hit[1] == pytest.approx(1600, rel=1e-9) and hit[2] == pytest.approx(hole_area, rel=1e-4)
     assert ts._area_mismatch([holed], [meshes["holed"]], 0.5) == []
     assert ts._area_mismatch([cyl], [meshes["cyl"]], 0.5) == []
+
+
+def test_tiny_faces_are_not_refined_by_the_angle_alone():
+    # bearing.iges: B-spline faces 0.02 mm across. Below a deflection's worth the angular
+    # criterion alone refines (each segment turns by angle_deg whatever its chord error),
+    # down to BRepMesh's MinSize: at 0.01 of the deflection it took 6,862 triangles at
+    # 0.1 mm to measure 0.0007 mm; at OCCT's own 0.1 (tessellate.MIN_SIZE) 815, and the
+    # guarantee still holds every face.
+    from conftest import CORPUS, corpus_missing
+
+    if corpus_missing():
+        pytest.skip(corpus_missing())
+    proto = proto_from_file(CORPUS / "occt" / "bearing.iges")
+    part, rep = mesh_prototype(proto, MeshSettings(chord_tolerance_mm=0.1))
+    print(f"\nbearing at 0.1 mm: {part.n_triangles} triangles, {rep.max_deviation_mm:.4f} mm")
+    assert rep.guarantee == "met" and rep.max_deviation_mm <= 0.1
+    assert part.n_triangles <= 1500
+    d = independent_deviation(proto, part, n=1000, seed=2)
+    assert float(np.nanmax(d)) <= 0.1

@@ -24,12 +24,15 @@ What keeps it safe, face by face:
     shared with the neighbouring faces, its seams (where OCCT duplicates the seam nodes, so
     the seam is an open edge in the index topology) and its poles; the candidate must have
     exactly the same open edges and no edge used more than twice. Conformity across faces,
-    the open-edge length and the non-manifold count are then what they were;
+    the open-edge length and the non-manifold count are then what they were (a candidate
+    triangle on an edge used more than twice, or on an open edge that changed, fails and
+    is mended like the others);
   * every candidate is measured against the exact surface with `tessellate.distances` at
     the samples `measure` uses (centroids, edge midpoints) and, because the triangles grow,
     at three more interior points each (barycentric (4, 1, 1) / 6 and its rotations); it
     must hold `limit`;
-  * no triangle folds: its geometric normal agrees with its corners' exact normals, and in
+  * no triangle folds (BRepMesh's own folds excepted, which stay as they are, their corners
+    locked): its geometric normal agrees with its corners' exact normals, and in
     (u, v) it keeps the orientation every original triangle had;
   * no new sliver: the smallest angle stays at least min(1 degree, the original's smallest);
   * the angular deflection stays bounded: the largest angle between a triangle's corner
@@ -66,6 +69,14 @@ OPTIMIZE_RESERVE = 0.1
 _INTERIOR = np.array([[4.0, 1.0, 1.0], [1.0, 4.0, 1.0], [1.0, 1.0, 4.0]]) / 6.0
 
 SLIVER_DEG = 1.0
+
+# In optimize_face's second pass, a repair round that would lock more than this share of
+# the removed vertices halves the error target instead...
+SPREAD_OUT = 0.5
+
+# ... and runs only where the first pass removed less than this share of what its first
+# candidate did (the faces it mended by locking nearly everything).
+PASS2_BELOW = 0.5
 
 # The largest angle between two corner normals of a triangle the stage may leave, as a
 # multiple of MeshSettings.angle_deg (or the face's own largest, where that is more).
@@ -104,6 +115,30 @@ def _open_edges(tris: np.ndarray, n: int, unique=None) -> tuple[np.ndarray, bool
     use = np.bincount(tri_edge.ravel(), minlength=len(edges))
     keys = edges[use == 1, 0] * n + edges[use == 1, 1]
     return np.sort(keys), bool((use > 2).any())
+
+
+def _topology_changed(cand, n, edges, tri_edge, open_before) -> np.ndarray:
+    """(t,) bool: the candidate's triangles on an edge used more than twice, on an open edge
+    the original did not have, or at an original open edge the candidate lost or closed.
+    The locks keep every open edge's vertices, but beside BRepMesh's folds meshoptimizer
+    was measured stacking a third triangle on a locked boundary edge (wrenchnut.stp's
+    thread faces); those triangles are mended like any other failing ones."""
+    use = np.bincount(tri_edge.ravel(), minlength=len(edges))
+    keys = edges[:, 0] * n + edges[:, 1]
+    wrong = (use > 2) | ((use == 1) != np.isin(keys, open_before))
+    bad = wrong[tri_edge].any(axis=1)
+    lost = np.setdiff1d(open_before, keys[use == 1], assume_unique=True)
+    if len(lost):
+        ends = np.zeros(n, dtype=bool)
+        ends[np.concatenate([lost // n, lost % n])] = True
+        bad |= ends[cand].any(axis=1)
+    return bad
+
+
+def _tri_keys(tris: np.ndarray, n: int) -> np.ndarray:
+    """(t,) int64: one key per triangle over n vertices, whatever its corners' order."""
+    s = np.sort(tris, axis=1)
+    return (s[:, 0] * n + s[:, 1]) * n + s[:, 2]
 
 
 def min_angles_deg(p: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -189,8 +224,7 @@ class _Measured:
         self._sort()
 
     def _tkey(self, tris):
-        s = np.sort(tris, axis=1)
-        return (s[:, 0] * self.n + s[:, 1]) * self.n + s[:, 2]
+        return _tri_keys(tris, self.n)
 
     def _ekey(self, edges):
         return np.minimum(edges[:, 0], edges[:, 1]) * self.n + np.maximum(edges[:, 0], edges[:, 1])
@@ -302,7 +336,17 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     tori: a collapse meshoptimizer prices near 0 leaves a triangle 2-3x over the limit).
     So the triangles a check rejects are not accepted but mended: the removed vertices
     under them (in (u, v)) are locked and the face simplified again, up to REPAIR_ROUNDS
-    times; what still fails then keeps its original mesh."""
+    times; what still fails then keeps its original mesh.
+
+    Second pass: where the failures of a round lie under most of what it removed, the
+    collapses went too far all over rather than in a few places, and locking leaves
+    little to collapse (cornetta.stp at 1 mm: a 1,218-triangle B-spline strip taken to 30,
+    16 of them over, whose boxes cover 594 of the removed vertices). Where the first pass
+    met that and removed less than PASS2_BELOW of its first candidate's triangles, the
+    face starts again from its own locks, halving the error target at such rounds instead
+    of locking; the pass that removes more wins. Measured over the 14 trade-off files:
+    42,885 to 33,659 triangles at 1 mm, 83,087 to 72,905 at 0.1 mm, 568,743 to 553,039 at
+    0.01 mm (with BRepMesh's own folds kept, below), every file still within tolerance."""
     tris = fm.tris
     n = len(fm.positions)
     if len(tris) < 4 or len(fm.cent_err) != len(tris):
@@ -327,12 +371,25 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     open_before, nm_before = _open_edges(tris, n, unique0)
     if nm_before:
         return fm, 0
-    if not (_facing(p, nor, tris) > 0).all():
-        return fm, 0  # a fold or pole fan already there: nothing to compare against
-    uv_sign0 = _uv_sign(uv, tris)
+    # BRepMesh's own folds (triangles facing against the exact normals: measured on
+    # wrenchnut.stp's thread B-splines, 16 to 25 a face, slivers under 0.2 degree) stay as
+    # they are: their corners are locked, so no collapse touches them, and the checks below
+    # judge every other triangle. Refusing such a face instead kept 8,400 of wrenchnut's
+    # 11,214 triangles out of the stage, about half of which it removes.
+    fold0 = ~(_facing(p, nor, tris) > 0)
+    if fold0.all():
+        return fm, 0
+    sound = ~fold0
+    folds = _tri_keys(tris[fold0], n)
+    if fold0.any():
+        lock = lock.copy()
+        lock[tris[fold0].ravel()] = True
+        if lock.all():
+            return fm, 0
+    uv_sign0 = _uv_sign(uv, tris)[sound]
     uv_ok = bool((uv_sign0 == uv_sign0[0]).all() and uv_sign0[0] != 0)
-    min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris).min())) - 1e-9
-    spread = max(SPREAD_FACTOR * angle_deg, float(_normal_spread_deg(nor, tris).max())) + 1e-9
+    min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris[sound]).min())) - 1e-9
+    spread = max(SPREAD_FACTOR * angle_deg, float(_normal_spread_deg(nor, tris[sound]).max())) + 1e-9
     ceiling = limit_mm if ceiling_mm is None else max(ceiling_mm, limit_mm)
     # Rounding allowance: of the face's size, not of its distance to the origin (which
     # would let a translated copy accept what the original rejects), plus a few ulps of
@@ -346,48 +403,65 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     ring = np.concatenate([e0, e0[:, ::-1]])  # (2e, 2) directed original edges
     lock = lock.copy()
     measured = _Measured(n, fm)
-    for _ in range(REPAIR_ROUNDS):
-        cand = order[_simplify(local_c, tris_c, lock[order], OPTIMIZE_FRACTION * limit_mm)]
-        if len(cand) >= len(tris) or len(cand) == 0:
-            return fm, 0
-        edges, tri_edge = unique_edges(cand)
-        keys, nm = _open_edges(cand, n, (edges, tri_edge))
-        if nm or not np.array_equal(keys, open_before):
-            return fm, 0  # the locks should make this impossible: do not mend, keep
-        bad = ~(_facing(p, nor, cand) > 0)
-        if uv_ok:
-            bad |= _uv_sign(uv, cand) != uv_sign0[0]
-        bad |= min_angles_deg(p, cand) < min_angle
-        bad |= _normal_spread_deg(nor, cand) > spread
-        if max_edge_mm:
-            long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
-            bad |= long[tri_edge].any(axis=1)
-        got = measured.lookup(face, fm, cand, edges)
-        if got is None:
-            return fm, 0
-        cent, inner, mid = got
-        t = len(cand)
-        ok = lambda x: np.isfinite(x) & (x <= bound)  # noqa: E731
-        bad |= ~ok(cent) | (inner > bound) | (~ok(mid))[tri_edge].any(axis=1)
-        if not bad.any():
-            used = np.unique(cand)
-            remap = np.full(n, -1, dtype=np.int64)
-            remap[used] = np.arange(len(used))
-            out = _FaceMesh(p[used], nor[used], uv[used], remap[cand], fm.fingerprint,
-                            cent_err=cent, edges=remap[edges], edge_err=mid)
-            return out, len(tris) - t
-        removed = np.zeros(n, dtype=bool)
-        removed[used0] = True
-        removed[cand.ravel()] = False
-        # The removed vertices under the failing triangles, and those next (in the original
-        # mesh) to their corners: a failing triangle over kept vertices only has them.
-        near = np.zeros(n, dtype=bool)
-        near[np.flatnonzero(removed)[_covered(uv, cand[bad], uv[removed])]] = True
-        corner = np.zeros(n, dtype=bool)
-        corner[cand[bad].ravel()] = True
-        near[ring[:, 1][corner[ring[:, 0]]]] = True
-        hit = np.flatnonzero(near & removed)
-        if len(hit) == 0:
-            return fm, 0  # nothing left to lock there: the failure is not mendable
-        lock[hit] = True
-    return fm, 0
+    base_lock = lock
+    best: tuple[_FaceMesh, int] = (fm, 0)
+    spread_seen, potential = False, None
+    for spread_out in (False, True):
+        if spread_out and (not spread_seen or best[1] >= PASS2_BELOW * potential):
+            break
+        lock = base_lock.copy()
+        target = OPTIMIZE_FRACTION * limit_mm
+        for _ in range(REPAIR_ROUNDS):
+            cand = order[_simplify(local_c, tris_c, lock[order], target)]
+            if potential is None:
+                potential = len(tris) - len(cand)
+            if len(cand) >= len(tris) or len(cand) == 0:
+                break
+            edges, tri_edge = unique_edges(cand)
+            bad = _topology_changed(cand, n, edges, tri_edge, open_before)
+            bad |= ~(_facing(p, nor, cand) > 0)
+            if uv_ok:
+                bad |= _uv_sign(uv, cand) != uv_sign0[0]
+            bad |= min_angles_deg(p, cand) < min_angle
+            bad |= _normal_spread_deg(nor, cand) > spread
+            if len(folds):
+                bad &= ~np.isin(_tri_keys(cand, n), folds)  # a fold kept as BRepMesh made it
+            if max_edge_mm:
+                long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
+                bad |= long[tri_edge].any(axis=1)
+            got = measured.lookup(face, fm, cand, edges)
+            if got is None:
+                return best
+            cent, inner, mid = got
+            t = len(cand)
+            ok = lambda x: np.isfinite(x) & (x <= bound)  # noqa: E731
+            bad |= ~ok(cent) | (inner > bound) | (~ok(mid))[tri_edge].any(axis=1)
+            if not bad.any():
+                used = np.unique(cand)
+                remap = np.full(n, -1, dtype=np.int64)
+                remap[used] = np.arange(len(used))
+                if len(tris) - t > best[1]:
+                    best = (_FaceMesh(p[used], nor[used], uv[used], remap[cand], fm.fingerprint,
+                                      cent_err=cent, edges=remap[edges], edge_err=mid), len(tris) - t)
+                break
+            removed = np.zeros(n, dtype=bool)
+            removed[used0] = True
+            removed[cand.ravel()] = False
+            # The removed vertices under the failing triangles, and those next (in the
+            # original mesh) to their corners: a failing triangle over kept vertices only
+            # has them.
+            near = np.zeros(n, dtype=bool)
+            near[np.flatnonzero(removed)[_covered(uv, cand[bad], uv[removed])]] = True
+            corner = np.zeros(n, dtype=bool)
+            corner[cand[bad].ravel()] = True
+            near[ring[:, 1][corner[ring[:, 0]]]] = True
+            hit = np.flatnonzero(near & removed)
+            if len(hit) == 0:
+                break  # nothing left to lock there: not mendable this way
+            if len(hit) > SPREAD_OUT * int(removed.sum()):
+                spread_seen = True
+                if spread_out:
+                    target *= 0.5
+                    continue
+            lock[hit] = True
+    return best

@@ -163,6 +163,15 @@ class _FaceMesh:
 EDGE_RESERVE = 0.1
 
 
+# BRepMesh's shortest segment, as a fraction of the deflection (OCCT's own default ratio).
+# Below it the angular criterion alone refines: curvature radii far under the deflection
+# turn by angle_deg per segment whatever the chord error, down to this size. At 0.01 (the
+# earlier value) bearing.iges (faces 0.02 mm across) took 5,724 triangles at 0.1 mm and
+# 13,921 at 0.01 mm, measuring 0.0007 mm, where 583 hold 0.0025 mm; the chord guarantee
+# refines on its own wherever a face needs it, so the floor costs no accuracy.
+MIN_SIZE = 0.1
+
+
 def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = True) -> IMeshTools_Parameters:
     p = IMeshTools_Parameters()
     p.Deflection = 2.0 * (1.0 - EDGE_RESERVE) * deflection
@@ -178,8 +187,7 @@ def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = Tru
     p.MeshAlgo = _ALGOS[algo]
     p.Relative = False
     p.InParallel = parallel
-    # Tiny parts (0.8 mm at 1 um) need segments far below OCCT's default minimum size.
-    p.MinSize = max(deflection * 0.01, 1e-7)
+    p.MinSize = max(deflection * MIN_SIZE, 1e-7)
     p.ControlSurfaceDeflection = True
     return p
 
