@@ -17,7 +17,7 @@ from prep.kernel.optimize import SLIVER_DEG, locked_vertices, min_angles_deg
 from prep.mesh.edges import coincidence_eps, edge_stats
 
 TOL = 0.1  # mm
-# Measured with this code: rim.step 28362 -> 26552 (6.4%), body_panel.step 3886 -> 3292 (15%).
+# Measured with this code: rim.step 28362 -> 26510 (6.5%), body_panel.step 3886 -> 3292 (15%).
 # Since BRepMesh is given edges at the tolerance and its faces their edges' deflection
 # (tessellate.EDGE_RESERVE, `_params`), its meshes are leaner and the stage has less to take
 # (it took 22% and 40% of 50956 and 8062 before). The rim's mesh is mostly its edge

@@ -78,6 +78,13 @@ SPREAD_OUT = 0.5
 # candidate did (the faces it mended by locking nearly everything).
 PASS2_BELOW = 0.5
 
+# ... and on faces of fewer triangles than this. Measured over the 14 trade-off files at
+# 0.01 mm: the second pass on the 26 faces of 5,000 triangles or more cost 38% of the
+# stage's work (meshoptimizer runs times triangles: 1.65 M of 4.33 M) and removed none;
+# on the smaller faces it removed 1,698. (At 1,000 it also skipped cornetta's B-spline
+# strips at 0.1 mm, 3,800 triangles.)
+PASS2_MAX_TRIANGLES = 5000
+
 # The largest angle between two corner normals of a triangle the stage may leave, as a
 # multiple of MeshSettings.angle_deg (or the face's own largest, where that is more).
 # BRepMesh holds the angle per segment; held here at 1x it was the check most candidates
@@ -403,15 +410,18 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     ring = np.concatenate([e0, e0[:, ::-1]])  # (2e, 2) directed original edges
     lock = lock.copy()
     measured = _Measured(n, fm)
-    base_lock = lock
     best: tuple[_FaceMesh, int] = (fm, 0)
-    spread_seen, potential = False, None
+    # The second pass would repeat the first round for round up to the first round whose
+    # failures spread out, and halve the target there: it resumes from that round's locks.
+    resume, potential = None, None
     for spread_out in (False, True):
-        if spread_out and (not spread_seen or best[1] >= PASS2_BELOW * potential):
-            break
-        lock = base_lock.copy()
-        target = OPTIMIZE_FRACTION * limit_mm
-        for _ in range(REPAIR_ROUNDS):
+        if spread_out:
+            if resume is None or best[1] >= PASS2_BELOW * potential or len(tris) >= PASS2_MAX_TRIANGLES:
+                break
+            lock, target, rounds = resume
+        else:
+            lock, target, rounds = lock.copy(), OPTIMIZE_FRACTION * limit_mm, REPAIR_ROUNDS
+        for k in range(rounds):
             cand = order[_simplify(local_c, tris_c, lock[order], target)]
             if potential is None:
                 potential = len(tris) - len(cand)
@@ -459,7 +469,8 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
             if len(hit) == 0:
                 break  # nothing left to lock there: not mendable this way
             if len(hit) > SPREAD_OUT * int(removed.sum()):
-                spread_seen = True
+                if not spread_out and resume is None:
+                    resume = (lock.copy(), 0.5 * target, rounds - k - 1)
                 if spread_out:
                     target *= 0.5
                     continue
