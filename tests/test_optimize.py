@@ -85,13 +85,7 @@ def test_no_new_slivers_or_flips(pair):
         ma = min_angles_deg(a.positions, a.triangles[a.triangle_face == f]).min()
         mb = min_angles_deg(b.positions, b.triangles[b.triangle_face == f]).min()
         assert mb >= min(SLIVER_DEG, ma) - 1e-9, (f, ma, mb)
-    t = b.triangles
-    g = np.cross(b.positions[t[:, 1]] - b.positions[t[:, 0]], b.positions[t[:, 2]] - b.positions[t[:, 0]])
-    facing = np.einsum("ij,ij->i", g, b.normals[t].astype(np.float64).sum(axis=1))
-    ta = a.triangles
-    ga = np.cross(a.positions[ta[:, 1]] - a.positions[ta[:, 0]], a.positions[ta[:, 2]] - a.positions[ta[:, 0]])
-    facing_a = np.einsum("ij,ij->i", ga, a.normals[ta].astype(np.float64).sum(axis=1))
-    assert (facing <= 0).sum() <= (facing_a <= 0).sum()
+    assert (_facing(b) <= 0).sum() <= (_facing(a) <= 0).sum()
 
 
 def test_normals_and_uv_of_kept_vertices_are_the_originals(pair):
@@ -134,10 +128,8 @@ def test_part_far_from_origin_optimizes_like_at_origin(kind, tmp_path):
 def test_setting_reaches_the_mesher():
     from prep.config.settings import Settings
 
-    # On by default: with BRepMesh's leaner meshes the whole conversion with the stage
-    # takes 1.07x the time it took without it before (bench/tradeoff.py, 16 files, geometric
-    # mean), within issue 14's 1.15. The kernel's MeshSettings keeps False: a caller of
-    # mesh_prototype asks for the stage.
+    # On by default (README: what it costs and buys, bench/tradeoff.py). The kernel's
+    # MeshSettings keeps False: a caller of mesh_prototype asks for the stage.
     assert Settings.from_options().mesh_settings(100.0).optimize is True
     assert Settings.from_options(optimize=False).mesh_settings(100.0).optimize is False
 
@@ -205,6 +197,8 @@ def _corpus_pair(rel: str, tol: float):
 
 
 def _facing(part) -> np.ndarray:
+    """(t,) each triangle's geometric normal dotted with its corners' summed normals: <= 0
+    where it folds against the surface."""
     t = part.triangles
     g = np.cross(part.positions[t[:, 1]] - part.positions[t[:, 0]], part.positions[t[:, 2]] - part.positions[t[:, 0]])
     return np.einsum("ij,ij->i", g, part.normals[t].astype(np.float64).sum(axis=1))

@@ -349,11 +349,13 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     collapses went too far all over rather than in a few places, and locking leaves
     little to collapse (cornetta.stp at 1 mm: a 1,218-triangle B-spline strip taken to 30,
     16 of them over, whose boxes cover 594 of the removed vertices). Where the first pass
-    met that and removed less than PASS2_BELOW of its first candidate's triangles, the
-    face starts again from its own locks, halving the error target at such rounds instead
-    of locking; the pass that removes more wins. Measured over the 14 trade-off files:
-    42,885 to 33,659 triangles at 1 mm, 83,087 to 72,905 at 0.1 mm, 568,743 to 553,039 at
-    0.01 mm (with BRepMesh's own folds kept, below), every file still within tolerance."""
+    met that and removed less than PASS2_BELOW of its first candidate's triangles (on
+    faces under PASS2_MAX_TRIANGLES), the face is simplified again from that round on,
+    halving the error target at such rounds instead of locking; the pass that removes
+    more wins. Measured over the 14 trade-off files, against the stage before this pass
+    and before BRepMesh's own folds were kept (below): 42,885 to 33,717 triangles at 1 mm,
+    83,087 to 72,905 at 0.1 mm, 568,743 to 553,039 at 0.01 mm, every file still within
+    tolerance."""
     tris = fm.tris
     n = len(fm.positions)
     if len(tris) < 4 or len(fm.cent_err) != len(tris):
@@ -389,7 +391,6 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     sound = ~fold0
     folds = _tri_keys(tris[fold0], n)
     if fold0.any():
-        lock = lock.copy()
         lock[tris[fold0].ravel()] = True
         if lock.all():
             return fm, 0
