@@ -34,7 +34,8 @@ What keeps it safe, face by face:
   * no triangle folds (BRepMesh's own folds excepted, which stay as they are, their corners
     locked): its geometric normal agrees with its corners' exact normals, and in
     (u, v) it keeps the orientation every original triangle had;
-  * no new sliver: the smallest angle stays at least min(1 degree, the original's smallest);
+  * no new sliver: the smallest angle stays at least min(1 degree, the original's smallest
+    outside its folds);
   * the angular deflection stays bounded: the largest angle between a triangle's corner
     normals stays at most max(SPREAD_FACTOR x MeshSettings.angle_deg, the original's largest);
   * with max_edge_length_mm, no edge grows past it.
@@ -407,9 +408,8 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     local_c = np.ascontiguousarray(local[order])
     tris_c = canonical_tris(rank[tris])
     used0 = np.unique(tris)
-    e0, _ = unique_edges(tris)
+    e0 = unique0[0]
     ring = np.concatenate([e0, e0[:, ::-1]])  # (2e, 2) directed original edges
-    lock = lock.copy()
     measured = _Measured(n, fm)
     best: tuple[_FaceMesh, int] = (fm, 0)
     # The second pass would repeat the first round for round up to the first round whose
