@@ -36,7 +36,7 @@ endif
 # The C kernels too: pip builds them into the tree (an editable install), so a changed
 # source must reinstall. A C compiler is installed with apt-get where there is none (and
 # apt-get is there); without one pip skips the kernels and prep runs slower.
-$(STAMP): $(BIN)/python pyproject.toml prep/kernel/_surfaces.c prep/mesh/_edges.c prep/scene/_closest.c | python-check
+$(STAMP): $(BIN)/python pyproject.toml prep/kernel/_surfaces.c prep/mesh/_edges.c prep/scene/_closest.c prep/kernel/_checks.c | python-check
 	@command -v cc >/dev/null 2>&1 || ! command -v apt-get >/dev/null 2>&1 || { apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends gcc libc6-dev; } || echo "make: no C compiler: prep installs without its C kernels (slower)"
 	$(BIN)/python -m pip install --quiet -e '.[test]'
 	touch $@

@@ -34,7 +34,9 @@ What is measured, per file and requested tolerance t:
     cones, spheres and tori, OCCT Newton projection otherwise); see `ShapeDistance` for how
     a sample finds its face when the mesh carries no face ids. Open edges are counted with
     prep's `prep.mesh.edges.edge_stats` at the coincidence distance (`coincidence_eps`).
-  * N / N_ideal: see `prep.kernel.ideal.IdealCount` for the formula and its constants.
+  * N / N_ideal: see `prep.kernel.ideal.IdealCount` for the formula and its constants;
+    N_ideal at the mesh's max deviation, and beside it "by face" with each face at the
+    deviation the mesh holds it to (`_ideal_by_face`: they differ where faces stall).
 
 Per-part limits: a file's sweep goes from coarse to fine and stops before a tolerance at
 which the triangles measured at the previous one, scaled by the tolerance ratio (the growth
@@ -417,8 +419,10 @@ class ShapeDistance:
                 out.append(c)
         return np.concatenate(out_p), np.concatenate(out_uv)
 
-    def measure(self, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-        """Deviation (s,) mm of every triangle centroid and unique edge midpoint."""
+    def measure(self, positions: np.ndarray, triangles: np.ndarray, faces: bool = False):
+        """Deviation (s,) mm of every triangle centroid and unique edge midpoint; with
+        `faces`, also (s,) int: the index (in `self.faces`) of the face each sample is
+        nearest (the candidate that gave its distance; an exact re-check keeps it)."""
         from prep.kernel.tessellate import distances
 
         p = positions
@@ -427,7 +431,7 @@ class ShapeDistance:
         e = np.unique(e, axis=0)
         samples = np.concatenate([p[t].mean(axis=1), p[e].mean(axis=1)])
         if not len(samples):
-            return np.zeros(0)
+            return (np.zeros(0), np.zeros(0, dtype=int)) if faces else np.zeros(0)
         k = min(self.k, len(self.ref_p))
         _, nn = self.tree.query(samples, k=k)
         nn = nn.reshape(len(samples), k)
@@ -441,6 +445,7 @@ class ShapeDistance:
         ref_idx = nn.reshape(-1)[first]
         f_idx = cand_f.reshape(-1)[first]
         best = np.full(len(samples), np.inf)
+        best_f = np.full(len(samples), -1)
         order = np.argsort(f_idx, kind="stable")
         f_sorted = f_idx[order]
         starts = np.flatnonzero(np.r_[True, f_sorted[1:] != f_sorted[:-1]])
@@ -451,6 +456,8 @@ class ShapeDistance:
             if d is None:
                 continue
             np.minimum.at(best, s_idx[rows], d)
+            si = s_idx[rows]  # each sample once per face (the keys are unique)
+            best_f[si[d == best[si]]] = int(f_sorted[a])
         # The worst sample decides the max: check it against the whole trimmed shape
         # exactly (BRepExtrema, milliseconds each) and keep the exact value, until the
         # worst one is a checked one. So a sample whose right face was missed among the
@@ -474,7 +481,8 @@ class ShapeDistance:
                     self.corrected += 1
                 best[i] = work[i] = exact
         # A sample whose candidates are all surface-less faces has no exact distance.
-        return best[np.isfinite(best)]
+        fin = np.isfinite(best)
+        return (best[fin], best_f[fin]) if faces else best[fin]
 
 
 # =========================================================================== ideal count
@@ -506,14 +514,17 @@ def _mesh_numbers(mesh: dict, dist: ShapeDistance) -> dict:
     from prep.mesh.edges import coincidence_eps, edge_stats
 
     t0 = time.perf_counter()
-    d = dist.measure(mesh["positions"], mesh["triangles"])
+    d, face = dist.measure(mesh["positions"], mesh["triangles"], faces=True)
+    face_dev = np.zeros(len(dist.faces))
+    np.maximum.at(face_dev, face[face >= 0], d[face >= 0])
     st = edge_stats(mesh["positions"], mesh["triangles"], coincidence_eps(mesh["positions"]))
     return {"triangles": int(len(mesh["triangles"])),
             "max_deviation_mm": float(d.max()) if len(d) else None,
             "p99_deviation_mm": float(np.percentile(d, 99)) if len(d) else None,
             "samples": int(len(d)), "open_edges": st.open_edges,
             "open_length_mm": st.open_length_mm, "non_manifold_edges": st.non_manifold_edges,
-            "bytes": mesh["bytes"], "measure_seconds": time.perf_counter() - t0}
+            "bytes": mesh["bytes"], "measure_seconds": time.perf_counter() - t0,
+            "_face_deviation_mm": face_dev}
 
 
 def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, casc_pool,
@@ -580,12 +591,35 @@ def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, c
                     last_tri, last_tol = len(raw["triangles"]), tol
             for who in ("prep", "cascadio"):
                 r = row[who]
+                face_dev = r.pop("_face_deviation_mm", None)
                 if "max_deviation_mm" in r and r["max_deviation_mm"]:
                     r["ideal_triangles"] = ideal(r["max_deviation_mm"])
                     r["n_over_ideal"] = r["triangles"] / r["ideal_triangles"] if r["ideal_triangles"] else None
+                    r["ideal_triangles_by_face"] = _ideal_by_face(ideal, face_dev, tol)
+                    r["n_over_ideal_by_face"] = (r["triangles"] / r["ideal_triangles_by_face"]
+                                                 if r["ideal_triangles_by_face"] else None)
             rec["settings"].append(row)
             _print_row(name, row)
     return rec
+
+
+def _ideal_by_face(ideal: IdealCount, face_dev: np.ndarray | None, tol: float) -> float | None:
+    """N_ideal with each face at the deviation the mesh holds it to, a second yardstick
+    beside `ideal(max deviation)`: the faces within the request at the largest deviation
+    among them, a face over it (a stall at a model gap, a coarse peer) at its own. The
+    part's max alone prices every face at the worst face's deviation: on
+    SampleCrankshaft4A at 0.01 mm, 277 triangles on faces stalled at 0.24 mm (edges off
+    their faces) set N_ideal for all the others, which hold 0.01. Equal to `ideal(max)`
+    where no face is over the request. `face_dev`: (faces,) mm, per face of
+    `ShapeDistance.faces`, the largest deviation of the samples nearest it (0 where none)."""
+    if face_dev is None or not len(face_dev):
+        return None
+    within = face_dev[face_dev <= tol]
+    floor = float(within.max()) if len(within) else 0.0
+    if not floor > 0:
+        return None
+    n = ideal(np.maximum(face_dev, floor))
+    return float(n) if math.isfinite(n) and n > 0 else None
 
 
 def _print_row(name: str, row: dict) -> None:
@@ -627,7 +661,8 @@ def ratios(files: list[dict]) -> dict:
     out = {"per_file": {}, "overall": {}}
     acc = {k: [] for k in ("time_equal_request", "triangles_equal_request", "bytes_equal_request",
                            "triangles_equal_deviation", "time_equal_deviation",
-                           "prep_n_over_ideal", "cascadio_n_over_ideal")}
+                           "prep_n_over_ideal", "cascadio_n_over_ideal",
+                           "prep_n_over_ideal_by_face", "cascadio_n_over_ideal_by_face")}
     for f in files:
         rows = [r for r in f["settings"] if "error" not in r["prep"] and "error" not in r["cascadio"]]
         if not rows:
@@ -640,6 +675,8 @@ def ratios(files: list[dict]) -> dict:
             per["bytes_equal_request"].append(p["bytes"]["total"] / max(c["bytes"]["total"], 1))
             per["prep_n_over_ideal"].append(p.get("n_over_ideal"))
             per["cascadio_n_over_ideal"].append(c.get("n_over_ideal"))
+            per["prep_n_over_ideal_by_face"].append(p.get("n_over_ideal_by_face"))
+            per["cascadio_n_over_ideal_by_face"].append(c.get("n_over_ideal_by_face"))
         cd = np.array([r["cascadio"]["max_deviation_mm"] or 0 for r in rows])
         ct = np.array([r["cascadio"]["triangles"] for r in rows], dtype=float)
         cs = np.array([r["cascadio"]["seconds"] for r in rows])
@@ -706,7 +743,7 @@ def _table(res: dict, files: list[dict]) -> None:
     print("\nprep / cascadio (geometric means; equal deviation = cascadio's curve interpolated "
           "in log-log at prep's measured max deviation)")
     head = (f"{'file':32s} {'time@req':>9s} {'tri@req':>8s} {'bytes@req':>9s} {'tri@dev':>8s} "
-            f"{'time@dev':>8s} {'N/Nid prep':>10s} {'N/Nid casc':>10s}")
+            f"{'time@dev':>8s} {'N/Nid prep':>10s} {'N/Nid casc':>10s} {'by face':>8s} {'casc':>8s}")
     print(head)
 
     def f_(v):
@@ -716,7 +753,8 @@ def _table(res: dict, files: list[dict]) -> None:
         print(f"{name:32s} {f_(r['time_equal_request']):>9s} {f_(r['triangles_equal_request'])} "
               f"{f_(r['bytes_equal_request']):>9s} {f_(r['triangles_equal_deviation'])} "
               f"{f_(r['time_equal_deviation'])} {f_(r['prep_n_over_ideal']):>10s} "
-              f"{f_(r['cascadio_n_over_ideal']):>10s}")
+              f"{f_(r['cascadio_n_over_ideal']):>10s} {f_(r['prep_n_over_ideal_by_face'])} "
+              f"{f_(r['cascadio_n_over_ideal_by_face'])}")
     o = res["overall"]
     st = o["prep_seconds_by_stage"]
     total = sum(st.values()) or 1.0

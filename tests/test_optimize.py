@@ -177,6 +177,45 @@ def test_report_gives_n_over_ideal_of_a_cylinder_in_closed_form(tmp_path):
     assert off.seconds_by_stage.ideal == 0.0
 
 
+def test_ideal_count_holds_each_face_to_its_own_deviation(tmp_path):
+    # IdealCount(e) with one e per face (bench/tradeoff.py's "by face" yardstick): each
+    # face's term at its own chord error, the scalar call where they are all equal. On a
+    # cylinder in closed form: the side's strips at e_side, the caps' polygons at e_cap.
+    import math
+
+    import cadquery as cq
+    from conftest import step_proto
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.GeomAbs import GeomAbs_SurfaceType
+
+    from prep.kernel.ideal import IdealCount
+
+    r, h = 20.0, 50.0
+    proto = step_proto(cq.Workplane().cylinder(h, r), tmp_path, "cyl")
+    side = [BRepAdaptor_Surface(f, True).GetType() == GeomAbs_SurfaceType.GeomAbs_Cylinder for f in proto.faces]
+    assert sum(side) == 1 and len(side) == 3
+    diag = [math.sqrt(8 * r * r + h * h) if s else 2 * r * math.sqrt(2) for s in side]
+    ideal = IdealCount(proto.faces, diag)
+
+    def closed_form(e_side, e_cap):
+        total = 0.0
+        for s, d in zip(side, diag):
+            e = e_side if s else e_cap
+            circle = math.ceil(2 * math.pi * math.sqrt(r) / math.sqrt(8 * e))
+            if s:
+                total += max(2 * math.pi * r * h / (math.sqrt(2 * e * r) * d), 2 * circle)
+            else:
+                total += max(math.pi * r * r / d ** 2, circle - 2)
+        return total
+
+    e_side, e_cap = 0.02, 0.3
+    per_face = np.where(side, e_side, e_cap)
+    assert ideal(per_face) == pytest.approx(closed_form(e_side, e_cap), rel=1e-6)
+    assert ideal(np.full(3, 0.05)) == ideal(0.05) == pytest.approx(closed_form(0.05, 0.05), rel=1e-6)
+    assert ideal(per_face) < ideal(e_side) and ideal(per_face) > ideal(e_cap)
+    assert math.isnan(ideal(np.where(side, 0.0, 0.1)))  # a face at 0 has no ideal count
+
+
 # ------------------------------------------------------------------ corpus faces the stage once left alone
 
 def _corpus_pair(rel: str, tol: float):
@@ -248,3 +287,102 @@ def test_second_pass_coarsens_faces_the_locks_could_not_mend():
     print(f"\ncornetta at 1 mm: {a.n_triangles} -> {b.n_triangles}")
     assert b.n_triangles <= 0.55 * a.n_triangles
     _assert_sound(off, on, 1.0)
+
+
+def test_compiled_triangle_checks_equal_numpy(sample_mesh):
+    """prep/kernel/_checks.c computes what the numpy checks compute: on the rim's real
+    triangles (positions, exact normals, (u, v)), on random triangles over its vertices
+    (folds, slivers), on degenerate ones (two corners or all three the same) and with a NaN
+    normal. The (u, v) cross product is the same expression, so equal; the dot products
+    may sum in another order than einsum's, so the rest agree to rounding."""
+    from prep.kernel import optimize
+
+    assert optimize._checks is not None, "the C kernel prep/kernel/_checks.c was not built"
+    _, part, _ = sample_mesh("rim.step", TOL, optimize=False)
+    p = part.positions.astype(np.float64)
+    nor = part.normals.astype(np.float64)
+    uv = part.surface_uv.astype(np.float64)
+    rng = np.random.default_rng(7)
+    n = len(p)
+    rand = rng.integers(0, n, (5000, 3))
+    degenerate = np.array([[0, 0, 1], [2, 3, 3], [4, 4, 4], [5, 6, 5]])
+    tris = np.concatenate([part.triangles.astype(np.int64), rand, degenerate])
+    nor[7] = np.nan
+    tris = np.concatenate([tris, [[7, 8, 9]]])
+    compiled = optimize.triangle_checks(p, nor, uv, tris)
+    saved = optimize._checks
+    try:
+        optimize._checks = None
+        reference = optimize.triangle_checks(p, nor, uv, tris)
+    finally:
+        optimize._checks = saved
+    assert compiled.shape == reference.shape == (len(tris), 4)
+    assert np.array_equal(compiled[:, 1], reference[:, 1])
+    # Facing: a dot of a cross product with a sum of normals, to a few ulps of its terms.
+    a, b, c = p[tris[:, 0]], p[tris[:, 1]], p[tris[:, 2]]
+    scale = np.linalg.norm(b - a, axis=1) * np.linalg.norm(c - a, axis=1) * 3.0
+    finite = np.isfinite(reference[:, 0])
+    assert np.array_equal(finite, np.isfinite(compiled[:, 0]))
+    assert np.all(np.abs(compiled[finite, 0] - reference[finite, 0]) <= 1e-12 * scale[finite] + 1e-300)
+    for k in (2, 3):
+        same_nan = np.isnan(compiled[:, k]) == np.isnan(reference[:, k])
+        assert same_nan.all(), k
+        ok = ~np.isnan(reference[:, k])
+        assert np.abs(compiled[ok, k] - reference[ok, k]).max() <= 1e-9, k
+    assert (compiled[-5:-1, 2] == 0).all()  # the degenerate triangles' smallest angle
+    assert np.isnan(compiled[-1, 3])  # a NaN normal fails no spread check, as in numpy
+
+
+def test_compiled_covered_equals_numpy():
+    """The repair's search for removed vertices under failing triangles (`_covered`) gives
+    the same points compiled as in numpy: small triangles scattered over (u, v) domains of
+    1e-3, 1 and 100 units, points on their corners (on a box's edge) and around them."""
+    from prep.kernel import optimize
+
+    assert optimize._checks is not None, "the C kernel prep/kernel/_checks.c was not built"
+    rng = np.random.default_rng(1)
+    hits = 0
+    for scale in (1e-3, 1.0, 100.0):
+        for _ in range(10):
+            n = int(rng.integers(3, 3000))
+            uv = rng.random((n, 2)) * scale
+            c = rng.integers(0, n, int(rng.integers(1, 300)))
+            corners = [uv[c] + rng.normal(size=(len(c), 2)) * 0.01 * scale for _ in range(2)]
+            uv = np.concatenate([uv, *corners])
+            tris = np.column_stack([c, n + np.arange(len(c)), n + len(c) + np.arange(len(c))])
+            pts = np.concatenate([uv[:10], rng.random((int(rng.integers(1, 3000)), 2)) * scale])
+            compiled = optimize._covered(uv, tris, pts)
+            saved = optimize._checks
+            try:
+                optimize._checks = None
+                reference = optimize._covered(uv, tris, pts)
+            finally:
+                optimize._checks = saved
+            assert compiled.dtype == bool and np.array_equal(compiled, reference)
+            hits += int(reference.sum())
+    assert hits > 0  # some points were inside, some (most) not
+
+
+def test_stalled_face_is_simplified_within_what_it_measures():
+    # hammer.iges at 1 mm: a face whose edges lie off its surface (a model gap), so its
+    # refinement stalls over the target (2.4 mm); the stage simplifies it all the same, with
+    # the deviation it measures as its bound, and that deviation does not grow (measured
+    # here, unsewn: 2,285 -> 1,267 triangles; sewn, through prep.convert: 1,218 -> 516).
+    # It used to leave such faces whole.
+    off, on = _corpus_pair("occt/hammer.iges", 1.0)
+    (_, a, ra), (_, b, rb) = off, on
+    assert ra.guarantee == rb.guarantee == "stalled"
+
+    def per_face(part):
+        dev = np.zeros(part.n_faces)
+        np.maximum.at(dev, part.triangle_face, np.nan_to_num(part.triangle_deviation.astype(float)))
+        return dev, np.bincount(part.triangle_face, minlength=part.n_faces)
+
+    dev_a, n_a = per_face(a)
+    dev_b, n_b = per_face(b)
+    over = np.flatnonzero(dev_a > 1.0)
+    assert len(over) > 0  # the case under test is there
+    print(f"\nhammer at 1 mm: stalled faces {over.tolist()}, triangles {n_a[over].tolist()} -> {n_b[over].tolist()}")
+    assert n_b[over].sum() < 0.8 * n_a[over].sum()
+    assert np.all(dev_b[over] <= dev_a[over] * (1 + 1e-9) + 1e-9)
+    assert rb.max_deviation_mm <= ra.max_deviation_mm * (1 + 1e-9) + 1e-9

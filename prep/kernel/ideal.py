@@ -75,9 +75,10 @@ class IdealCount:
         from OCP.TopExp import TopExp_Explorer
         from OCP.TopoDS import TopoDS
 
-        self.faces = []  # per face: dict(k1, k2, w, D, edges_sqrtk, edges_len, holes)
+        self.n_given = len(faces)
+        self.faces = []  # per face: dict(index, k1, k2, w, D, edges_sqrtk, edges_len, holes)
         props = GProp_GProps()
-        for face, diag in zip(faces, face_diag):
+        for index, (face, diag) in enumerate(zip(faces, face_diag)):
             # The face's extent from its reference mesh (ShapeDistance): OCCT's geometric
             # box of a B-spline face bounds its control net, not the trimmed face.
             if BRep_Tool.Surface_s(face) is None or not diag > 0:
@@ -85,7 +86,7 @@ class IdealCount:
             BRepGProp.SurfaceProperties_s(face, props)
             area = abs(float(props.Mass()))
             ad = BRepAdaptor_Surface(face, True)
-            rec = {"D": diag, "area": area, "k1": np.zeros(0), "k2": np.zeros(0), "w": np.zeros(0)}
+            rec = {"index": index, "D": diag, "area": area, "k1": np.zeros(0), "k2": np.zeros(0), "w": np.zeros(0)}
             if ad.GetType() != ST.GeomAbs_Plane and area > 0:
                 u0, u1, v0, v1 = BRepTools.UVBounds_s(face)
                 cls = BRepTopAdaptor_FClass2d(face, 1e-7)
@@ -136,11 +137,22 @@ class IdealCount:
             rec["holes"] = max(wires - 1, 0)
             self.faces.append(rec)
 
-    def __call__(self, e: float) -> float:
-        if not (e > 0):
+    def __call__(self, e) -> float:
+        """N_ideal at chord error `e` (mm): one value for every face, or (faces,) values,
+        one per face given to the constructor (each face held to its own); NaN where one
+        the sum needs is not positive."""
+        per_face = np.ndim(e) > 0
+        if per_face:
+            e_all = np.asarray(e, dtype=float)
+            assert e_all.shape == (self.n_given,), (e_all.shape, self.n_given)
+        elif not (e > 0):
             return float("nan")
         total = 0.0
         for f in self.faces:
+            if per_face:
+                e = float(e_all[f["index"]])
+                if not (e > 0):
+                    return float("nan")
             n_b = float(np.maximum(1.0, np.ceil(f["sqrtk"] / math.sqrt(8.0 * e))).sum())
             n_trim = max(n_b + 2 * f["holes"] - 2, 1.0)
             if len(f["w"]):

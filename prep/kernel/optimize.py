@@ -53,6 +53,11 @@ from prep.kernel.tessellate import _FaceMesh, distances
 from prep.mesh.canonical import canonical_mesh, canonical_tris
 from prep.mesh.subdivide import unique_edges
 
+try:
+    from prep.kernel import _checks
+except ImportError:  # not built: `triangle_checks` takes its numpy path
+    _checks = None
+
 # The error target given to meshoptimizer, as a fraction of the face's limit: its quadric
 # error is a distance to the original facets at the vertices, not the chord error inside
 # the triangles, so it aims under the limit and the exact check mends the rest.
@@ -111,7 +116,7 @@ def locked_vertices(tris: np.ndarray, n: int, unique=None) -> np.ndarray:
     edges, tri_edge = unique_edges(tris) if unique is None else unique
     use = np.bincount(tri_edge.ravel(), minlength=len(edges))
     lock = np.ones(n, dtype=bool)
-    lock[np.unique(tris)] = False
+    lock[tris.ravel()] = False
     lock[edges[use != 2].ravel()] = True
     return lock
 
@@ -132,15 +137,25 @@ def _topology_changed(cand, n, edges, tri_edge, open_before) -> np.ndarray:
     was measured stacking a third triangle on a locked boundary edge (wrenchnut.stp's
     thread faces); those triangles are mended like any other failing ones."""
     use = np.bincount(tri_edge.ravel(), minlength=len(edges))
+    # Both key lists are sorted and unique (unique_edges' order), so membership is a
+    # searchsorted each way: np.isin and np.setdiff1d sort them again (0.15 s of the
+    # rim's 1.6 s stage at 0.01 mm).
     keys = edges[:, 0] * n + edges[:, 1]
-    wrong = (use > 2) | ((use == 1) != np.isin(keys, open_before))
+    wrong = (use > 2) | ((use == 1) != _member(keys, open_before))
     bad = wrong[tri_edge].any(axis=1)
-    lost = np.setdiff1d(open_before, keys[use == 1], assume_unique=True)
+    lost = open_before[~_member(open_before, keys[use == 1])]
     if len(lost):
         ends = np.zeros(n, dtype=bool)
         ends[np.concatenate([lost // n, lost % n])] = True
         bad |= ends[cand].any(axis=1)
     return bad
+
+
+def _member(q: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(len(q),) bool: which of q are in `keys`, a sorted int64 array."""
+    if len(keys) == 0:
+        return np.zeros(len(q), dtype=bool)
+    return keys[np.minimum(np.searchsorted(keys, q), len(keys) - 1)] == q
 
 
 def _tri_keys(tris: np.ndarray, n: int) -> np.ndarray:
@@ -174,17 +189,28 @@ def _facing(p, nor, tris) -> np.ndarray:
     return np.einsum("ij,ij->i", g, nor[tris].sum(axis=1))
 
 
-def _uv_sign(uv, tris) -> np.ndarray:
-    """(t,) sign of each triangle's signed area in (u, v)."""
-    d1, d2 = uv[tris[:, 1]] - uv[tris[:, 0]], uv[tris[:, 2]] - uv[tris[:, 0]]
-    return np.sign(d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0])
-
-
 def _normal_spread_deg(nor, tris) -> np.ndarray:
     """(t,) largest angle between two corner normals of each triangle, degrees."""
     n = nor[tris]
     cos = np.minimum.reduce([np.einsum("ij,ij->i", n[:, i], n[:, j]) for i, j in ((0, 1), (1, 2), (2, 0))])
     return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def triangle_checks(p, nor, uv, tris) -> np.ndarray:
+    """(t, 4) float64 per triangle: `_facing`, twice its signed (u, v) area,
+    `min_angles_deg` and `_normal_spread_deg`, in one compiled pass where it was built
+    (`prep/kernel/_checks.c`: the same expressions, equal to rounding, since its dot
+    products may sum in another order than einsum's), else by those numpy functions.
+    p, nor (n, 3) float64 (mm, unit normals), uv (n, 2)."""
+    tris = np.ascontiguousarray(tris, dtype=np.int64).reshape(-1, 3)
+    if _checks is None:
+        d1, d2 = uv[tris[:, 1]] - uv[tris[:, 0]], uv[tris[:, 2]] - uv[tris[:, 0]]
+        return np.column_stack([_facing(p, nor, tris), d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0],
+                                min_angles_deg(p, tris), _normal_spread_deg(nor, tris)])
+    out = np.empty((len(tris), 4))
+    _checks.triangle_checks(np.ascontiguousarray(p, dtype=np.float64), np.ascontiguousarray(nor, dtype=np.float64),
+                            np.ascontiguousarray(uv, dtype=np.float64), tris, out)
+    return out
 
 
 def _simplify(local: np.ndarray, tris: np.ndarray, lock: np.ndarray, error_mm: float) -> np.ndarray:
@@ -290,6 +316,13 @@ def _covered(uv: np.ndarray, tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
     out = np.zeros(len(pts), dtype=bool)
     if len(pts) == 0 or len(tris) == 0:
         return out
+    if _checks is not None:  # the same comparisons in one compiled loop (prep/kernel/_checks.c)
+        pts = np.ascontiguousarray(pts, dtype=np.float64)
+        ax = int(np.argmax(np.ptp(pts, axis=0)))
+        flags = np.zeros(len(pts), dtype=np.uint8)
+        _checks.covered(np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(tris, dtype=np.int64),
+                        pts, np.argsort(pts[:, ax], kind="stable").astype(np.int64), ax, flags)
+        return flags.view(bool)
     lo, hi = uv[tris].min(axis=1), uv[tris].max(axis=1)
     pad = 0.1 * (hi - lo)
     lo, hi = lo - pad, hi + pad
@@ -386,19 +419,20 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
     # they are: their corners are locked, so no collapse touches them, and the checks below
     # judge every other triangle. Refusing such a face instead kept 8,400 of wrenchnut's
     # 11,214 triangles out of the stage, about half of which it removes.
-    fold0 = ~(_facing(p, nor, tris) > 0)
+    checks0 = triangle_checks(p, nor, uv, tris)
+    fold0 = ~(checks0[:, 0] > 0)
     if fold0.all():
         return fm, 0
     sound = ~fold0
-    folds = _tri_keys(tris[fold0], n)
+    folds = np.sort(_tri_keys(tris[fold0], n))
     if fold0.any():
         lock[tris[fold0].ravel()] = True
         if lock.all():
             return fm, 0
-    uv_sign0 = _uv_sign(uv, tris)[sound]
+    uv_sign0 = np.sign(checks0[sound, 1])
     uv_ok = bool((uv_sign0 == uv_sign0[0]).all() and uv_sign0[0] != 0)
-    min_angle = min(SLIVER_DEG, float(min_angles_deg(p, tris[sound]).min())) - 1e-9
-    spread = max(SPREAD_FACTOR * angle_deg, float(_normal_spread_deg(nor, tris[sound]).max())) + 1e-9
+    min_angle = min(SLIVER_DEG, float(checks0[sound, 2].min())) - 1e-9
+    spread = max(SPREAD_FACTOR * angle_deg, float(checks0[sound, 3].max())) + 1e-9
     ceiling = limit_mm if ceiling_mm is None else max(ceiling_mm, limit_mm)
     # Rounding allowance: of the face's size, not of its distance to the origin (which
     # would let a translated copy accept what the original rejects), plus a few ulps of
@@ -430,13 +464,14 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
                 break
             edges, tri_edge = unique_edges(cand)
             bad = _topology_changed(cand, n, edges, tri_edge, open_before)
-            bad |= ~(_facing(p, nor, cand) > 0)
+            chk = triangle_checks(p, nor, uv, cand)
+            bad |= ~(chk[:, 0] > 0)
             if uv_ok:
-                bad |= _uv_sign(uv, cand) != uv_sign0[0]
-            bad |= min_angles_deg(p, cand) < min_angle
-            bad |= _normal_spread_deg(nor, cand) > spread
+                bad |= np.sign(chk[:, 1]) != uv_sign0[0]
+            bad |= chk[:, 2] < min_angle
+            bad |= chk[:, 3] > spread
             if len(folds):
-                bad &= ~np.isin(_tri_keys(cand, n), folds)  # a fold kept as BRepMesh made it
+                bad &= ~_member(_tri_keys(cand, n), folds)  # a fold kept as BRepMesh made it
             if max_edge_mm:
                 long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
                 bad |= long[tri_edge].any(axis=1)

@@ -884,7 +884,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     t_optimize = 0.0
     if settings.optimize:
         t0 = time.perf_counter()
-        removed = _optimize(faces, meshes, measured, targets, tol, settings)
+        removed = _optimize(faces, meshes, measured, tol, settings)
         t_optimize = time.perf_counter() - t0
     errs = np.array([face_err(i) for i in range(n_faces)])
     over_mask = errs > targets
@@ -953,11 +953,12 @@ def _ideal_triangles(faces, meshes, report: MeshReport) -> float | None:
     return float(n) if math.isfinite(n) and n > 0 else None
 
 
-def _optimize(faces, meshes, measured, targets, tol: float, settings: MeshSettings) -> int:
+def _optimize(faces, meshes, measured, tol: float, settings: MeshSettings) -> int:
     """The optimize stage over every measured face (`prep.kernel.optimize`), in place on
-    `meshes`: returns the triangles removed. A face's limit is its guarantee target (the
-    request, or its B-rep's own tolerance where larger) less the quantization reserve,
-    and never above what the request allows unless the face measured more already."""
+    `meshes`: returns the triangles removed. A face within the request may reach the
+    request less the quantization reserve (never less than it measures); a face over the
+    request (held to its B-rep's looser tolerance, or stalled over its target) may reach
+    only what it measures already."""
     from prep.kernel.optimize import face_limit, optimize_face
 
     removed = 0
@@ -965,11 +966,11 @@ def _optimize(faces, meshes, measured, targets, tol: float, settings: MeshSettin
         if m is None or not measured[i]:
             continue
         err = float(m.deviations.max(initial=0.0))
-        # A face held only to its B-rep's looser tolerance may keep that deviation, not
-        # grow to it: the request stays the bound wherever the face met it.
-        limit = (err if err <= targets[i] else None) if err > tol else face_limit(tol, err)
-        if limit is None:
-            continue
+        # A face over the request keeps its deviation, never grows: one held to its B-rep's
+        # looser tolerance does not grow to it, and one whose refinement stalled over its
+        # target is still simplified within what it measures (hammer.iges at 1 mm: its
+        # stalled face 19 from 1,218 to 516 triangles; skipped before).
+        limit = err if err > tol else face_limit(tol, err)
         meshes[i], k = optimize_face(faces[i], m, limit, settings.angle_deg, settings.max_edge_length_mm,
                                      ceiling_mm=tol if err <= tol else err)
         removed += k

@@ -63,10 +63,13 @@ LENGTH_TIE = 1e-5
 
 
 # From this many triangles on, the ties are flipped in one compiled loop
-# (`prep.mesh.edge_kernel.flip_ties_compiled`): the passes below cost some 0.5 ms a face in
-# numpy calls, 8% of a conversion at 0.01 mm (measured on body_panel, wrenchnut, 917_fusee
-# and the rim: 1.14 s over 251 faces).
-COMPILED_MIN_TRIANGLES = 256
+# (`prep.mesh.edge_kernel.flip_ties_compiled`), where it was built: the passes below cost
+# some 0.5 ms a face in numpy calls, 8% of a conversion at 0.01 mm (body_panel, wrenchnut,
+# 917_fusee and the rim: 1.14 s over 251 faces). Small faces too: with the
+# loop from 256 triangles on, the optimize stage over the 14 trade-off files at 1 and 0.1 mm
+# took 3.43 s, with it on every face 3.07 s (two runs each), the same triangles and
+# deviations on every file.
+COMPILED_MIN_TRIANGLES = 0
 
 
 def canonical_diagonals(uv: np.ndarray, tris: np.ndarray, rank: np.ndarray, local: np.ndarray,

@@ -25,9 +25,12 @@ _ROTATION = np.array([0, 0, 1, 0, 2, 2, 1, 0])
 
 
 # From this many triangles on, the edges come from a compiled bucket pass
-# (`prep.mesh.edge_kernel`): np.unique sorts 3m keys, which measured 0.9 s of a 7 s
-# conversion (wrenchnut.stp at 0.01 mm, 373 calls). Below it numpy is fast enough.
-COMPILED_MIN_TRIANGLES = 2048
+# (`prep.mesh.edge_kernel`), where it was built: np.unique sorts 3m keys (0.9 s of a 7 s
+# conversion, wrenchnut.stp at 0.01 mm, 373 calls), and on small meshes its call overhead
+# is what costs: compiled / numpy measured 9.5 / 92 us at 72 triangles, 50 / 294 at 882,
+# 102 / 532 at 2,048, the same edges. So every size takes it (the optimize stage calls this
+# on thousands of small faces: 6.5 s to 5.5 s over the 14 trade-off files at 1 and 0.1 mm).
+COMPILED_MIN_TRIANGLES = 0
 
 
 def unique_edges(tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
