@@ -336,14 +336,15 @@ def test_compiled_triangle_checks_equal_numpy(sample_mesh):
 def test_compiled_covered_equals_numpy():
     """The repair's search for removed vertices under failing triangles (`_covered`) gives
     the same points compiled as in numpy: small triangles scattered over (u, v) domains of
-    1e-3, 1 and 100 units, points on their corners (on a box's edge) and around them."""
+    1e-3, 1 and 100 units, points on their corners (on a box's edge) and around them, and
+    non-finite coordinates (which cover, and are covered by, nothing)."""
     from prep.kernel import optimize
 
     assert optimize._checks is not None, "the C kernel prep/kernel/_checks.c was not built"
     rng = np.random.default_rng(1)
     hits = 0
     for scale in (1e-3, 1.0, 100.0):
-        for _ in range(10):
+        for trial in range(10):
             n = int(rng.integers(3, 3000))
             uv = rng.random((n, 2)) * scale
             c = rng.integers(0, n, int(rng.integers(1, 300)))
@@ -351,6 +352,9 @@ def test_compiled_covered_equals_numpy():
             uv = np.concatenate([uv, *corners])
             tris = np.column_stack([c, n + np.arange(len(c)), n + len(c) + np.arange(len(c))])
             pts = np.concatenate([uv[:10], rng.random((int(rng.integers(1, 3000)), 2)) * scale])
+            if trial % 3 == 0:
+                uv[rng.integers(0, len(uv), 5), rng.integers(0, 2)] = (np.nan, np.inf, -np.inf)[trial % 9 // 3]
+                pts[rng.integers(0, len(pts), 5), rng.integers(0, 2)] = np.nan
             compiled = optimize._covered(uv, tris, pts)
             saved = optimize._checks
             try:

@@ -149,8 +149,10 @@ static PyObject *py_covered(PyObject *self, PyObject *args) {
     const int other = 1 - ax;
     for (Py_ssize_t i = 0; i < t; i++) {
         double lo[2], hi[2];
+        int finite = 1;
         for (int d = 0; d < 2; d++) {
             double a = uv[2 * tris[3 * i] + d], b = uv[2 * tris[3 * i + 1] + d], c = uv[2 * tris[3 * i + 2] + d];
+            if (!(isfinite(a) && isfinite(b) && isfinite(c))) finite = 0;
             double mn = a < b ? a : b, mx = a > b ? a : b;
             if (c < mn) mn = c;
             if (c > mx) mx = c;
@@ -158,8 +160,10 @@ static PyObject *py_covered(PyObject *self, PyObject *args) {
             lo[d] = mn - pad;
             hi[d] = mx + pad;
         }
+        if (!finite) continue;  /* a box with a non-finite corner covers nothing */
         /* The first point at or above lo[ax] (numpy's searchsorted, side left), then on
-         * while at or below hi[ax] (side right). */
+         * while at or below hi[ax] (side right). A non-finite point (sorted last, never
+         * at or below hi) is covered by nothing. */
         Py_ssize_t a = 0, b = k;
         while (a < b) {
             Py_ssize_t mid = a + (b - a) / 2;

@@ -308,7 +308,7 @@ class _Measured:
 def _covered(uv: np.ndarray, tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """(k,) bool: which (u, v) points (k, 2) lie in the (u, v) bounding box of some triangle
     of `tris`, widened by a tenth of its size (a removed vertex near a bad triangle's edge
-    belongs to it as well).
+    belongs to it as well). Non-finite (u, v) cover, and are covered by, nothing.
 
     Cost: the points are sorted along the axis they spread most on; each box takes the run
     of points within its extent there (searchsorted) and tests only those on the other
@@ -323,6 +323,14 @@ def _covered(uv: np.ndarray, tris: np.ndarray, pts: np.ndarray) -> np.ndarray:
         _checks.covered(np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(tris, dtype=np.int64),
                         pts, np.argsort(pts[:, ax], kind="stable").astype(np.int64), ax, flags)
         return flags.view(bool)
+    # A box with a non-finite corner covers nothing, a non-finite point is covered by
+    # nothing (as in the compiled loop).
+    tris = tris[np.isfinite(uv[tris]).all(axis=(1, 2))]
+    inf_pts = ~np.isfinite(pts).all(axis=1)
+    if inf_pts.any():
+        pts = np.where(inf_pts[:, None], np.nan, pts)
+    if len(tris) == 0:
+        return out
     lo, hi = uv[tris].min(axis=1), uv[tris].max(axis=1)
     pad = 0.1 * (hi - lo)
     lo, hi = lo - pad, hi + pad
