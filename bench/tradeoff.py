@@ -88,7 +88,8 @@ ATTRS = ("POSITION", "NORMAL", "TEXCOORD_0", "TANGENT", "indices")
 
 # =========================================================================== workers
 
-def _prep_job(source: str, tol: float, out_dir: str, optimize: bool = True) -> dict:
+def _prep_job(source: str, tol: float, out_dir: str, optimize: bool = True,
+              angle_interior: float | None = None) -> dict:
     """Convert one file with prep at chord tolerance `tol` (runs in a worker process):
     prep's stage functions called one by one, as `prep.pipeline.convert_scene` calls them,
     then the measurements its report cannot give, outside the end-to-end time."""
@@ -104,7 +105,7 @@ def _prep_job(source: str, tol: float, out_dir: str, optimize: bool = True) -> d
     # "plain" replaces the material rules (which give rims and bodies textured presets by
     # name): the untextured output is what cascadio writes.
     settings = Settings.from_options(chord_tolerance_mm=tol, angle_deg=ANGLE_DEG, material="plain",
-                                     optimize=optimize)
+                                     optimize=optimize, angle_interior_deg=angle_interior)
     t0 = time.perf_counter()
     try:
         read = pipeline.read_model(source, settings)
@@ -528,7 +529,7 @@ def _mesh_numbers(mesh: dict, dist: ShapeDistance) -> dict:
 
 
 def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, casc_pool,
-             optimize: bool = True) -> dict:
+             optimize: bool = True, angle_interior: float | None = None) -> dict:
     fmt = _fmt_of(path)
     t0 = time.perf_counter()
     shape = read_shape(path, fmt)
@@ -547,7 +548,7 @@ def run_file(path: Path, name: str, tolerances, max_triangles: int, prep_pool, c
                 rec["stopped_before"] = tol
                 break
             row = {"tolerance_mm": tol}
-            pr = prep_pool.submit(_prep_job, str(path), tol, tmp, optimize).result()
+            pr = prep_pool.submit(_prep_job, str(path), tol, tmp, optimize, angle_interior).result()
             entry, extra = pr["entry"], pr["extra"]
             if entry["status"] != "ok":
                 row["prep"] = {"error": entry["error"]}
@@ -774,6 +775,9 @@ def main() -> int:
     ap.add_argument("--json", type=Path, metavar="PATH",
                     help="write the results here (a subset run writes nothing without it)")
     ap.add_argument("--no-optimize", action="store_true", help="prep with tessellation.optimize off")
+    ap.add_argument("--angle-interior", type=float, metavar="DEG",
+                    help="prep's tessellation.angle_interior_deg (default: the angle, 20); cascadio "
+                         "is given its 20 degrees as always (results go to --json only)")
     args = ap.parse_args()
     try:
         import cascadio  # noqa: F401
@@ -800,7 +804,7 @@ def main() -> int:
         for path, name in files:
             try:
                 out_files.append(run_file(path, name, args.tolerance, args.max_triangles, prep_pool, casc_pool,
-                                          optimize=not args.no_optimize))
+                                          optimize=not args.no_optimize, angle_interior=args.angle_interior))
             except Exception as err:  # one file failing to read must not end the sweep
                 print(f"{name}: skipped ({type(err).__name__}: {err})", flush=True)
                 out_files.append({"file": name, "error": f"{type(err).__name__}: {err}", "settings": []})
@@ -809,14 +813,15 @@ def main() -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     import cascadio
     doc = {"tolerances_mm": args.tolerance, "angle_deg": ANGLE_DEG, "max_triangles": args.max_triangles,
-           "optimize": not args.no_optimize, "files_selected": args.files,
+           "optimize": not args.no_optimize, "angle_interior_deg": args.angle_interior,
+           "files_selected": args.files,
            "cascadio_version": getattr(cascadio, "__version__", None),
            "ideal_constants": {"elliptic": C_ELLIPTIC, "hyperbolic": C_HYPERBOLIC, "strip": C_STRIP},
            "wall_seconds": time.perf_counter() - t0, "ratios": res, "files": out_files}
     if args.json:
         args.json.write_text(json.dumps(doc, indent=1, default=float) + "\n")
         print(f"wrote {args.json}")
-    if not (args.quick or args.files):
+    if not (args.quick or args.files or args.angle_interior is not None):
         (RESULTS / "tradeoff.json").write_text(json.dumps(doc, indent=1, default=float) + "\n")
         _plots([f for f in out_files if f["settings"]], RESULTS / "tradeoff_triangles.png",
                RESULTS / "tradeoff_time.png")

@@ -67,6 +67,8 @@ def error(loader, path: Path, **kw) -> str:
     ("tessellation:\n  angle_deg: 120\n", 4, "tessellation.angle_deg: 120 is out of range (0, 90]"),
     ("tessellation:\n  angle_deg: 0\n", 4, "tessellation.angle_deg: 0 is out of range (0, 90]"),
     ("tessellation:\n  angle_deg: -5.5\n", 4, "tessellation.angle_deg: -5.5 is out of range (0, 90]"),
+    ("tessellation:\n  angle_interior_deg: 200\n", 4,
+     "tessellation.angle_interior_deg: 200 is out of range (0, 180]"),
     ("tessellation:\n  chord_tolerance_mm: 0\n", 4,
      "tessellation.chord_tolerance_mm: 0 is out of range (0, inf)"),
     ("tessellation:\n  chord_tolerance_mm: -0.1\n", 4,
@@ -716,16 +718,17 @@ def test_sections_are_the_tables_keys_with_its_defaults():
         if spec.type == "bool" and spec.flags:  # the flag sets the opposite of the default
             assert spec.flags[0].startswith("--no-") == spec.default, spec.key
     assert set(table.OVERRIDE_KEYS) == {
-        "chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "max_edge_length_mm", "guarantee",
+        "chord_tolerance_mm", "chord_tolerance_rel", "angle_deg", "angle_interior_deg", "max_edge_length_mm", "guarantee",
         "optimize", "max_triangles", "max_seconds", "sew", "sewing_tolerance_mm", "weld", "crease_deg", "uv_mode",
         "tangent_source", "material"}
 
 
 def test_the_flags_are_the_documented_ones():
     # The names users type today stay; --allow-partial, --no-report-3d,
-    # --deviation-attribute, the scene stage's four and delivery's three are the new flags.
+    # --deviation-attribute, the scene stage's four, delivery's three and --angle-interior
+    # are the new flags.
     assert {f for s in table.TABLE for f in s.flags} == {
-        "--tolerance", "--tolerance-rel", "--angle", "--max-edge", "--max-triangles", "--no-guarantee",
+        "--tolerance", "--tolerance-rel", "--angle", "--angle-interior", "--max-edge", "--max-triangles", "--no-guarantee",
         "--no-optimize", "--ideal",
         "--sewing-tolerance", "--no-sew", "--no-weld", "--crease", "--material", "--format", "--jobs", "-j",
         "--scheduler", "--memory-limit", "--part-timeout", "--allow-partial", "--no-report-3d",

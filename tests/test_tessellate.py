@@ -512,3 +512,31 @@ def test_tiny_faces_are_not_refined_by_the_angle_alone():
     assert part.n_triangles <= 1500
     d = independent_deviation(proto, part, n=1000, seed=2)
     assert float(np.nanmax(d)) <= 0.1
+
+
+def test_interior_angle_reaches_brepmesh(tmp_path):
+    # tessellation.angle_interior_deg: BRepMesh's angle inside the faces (None: angle_deg).
+    # On a lofted B-spline side at 1 mm, where the angle and not the chord decides, 40
+    # degrees takes fewer triangles than the default 20 (measured: 674 -> 350), the corner
+    # normals of a triangle spread further apart, and the guarantee and the open edges are
+    # the same. (BRepMesh's own meshers for the analytic kinds, spheres and tori, take no
+    # interior angle: the same triangles either way.)
+    import cadquery as cq
+    from conftest import step_proto
+
+    from prep.kernel.optimize import _normal_spread_deg
+    from prep.mesh.edges import coincidence_eps, edge_stats
+
+    loft = cq.Workplane().circle(20).workplane(offset=30).circle(10).workplane(offset=30).circle(25).loft()
+    proto = step_proto(loft, tmp_path, "loft")
+    got = {}
+    for interior in (None, 40.0):
+        part, rep = mesh(proto, 1.0, angle_deg=20.0, angle_interior_deg=interior)
+        assert rep.max_deviation_mm <= allowed(rep, 1.0)
+        spread = _normal_spread_deg(part.normals.astype(np.float64), part.triangles)
+        st = edge_stats(part.positions, part.triangles, coincidence_eps(part.positions))
+        got[interior] = (part.n_triangles, float(np.median(spread)), st.open_edges, st.non_manifold_edges)
+    print(f"\nloft at 1 mm: interior 20 deg {got[None]}, 40 deg {got[40.0]}")
+    assert got[40.0][0] < 0.8 * got[None][0]
+    assert got[40.0][1] > got[None][1]
+    assert got[40.0][2:] == got[None][2:]

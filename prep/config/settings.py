@@ -259,7 +259,7 @@ class Settings:
                     f"part has zero size (bounding-box diagonal {diagonal_mm:g} mm), so the relative "
                     f"chord tolerance {t.chord_tolerance_rel:g} gives no length; use chord_tolerance_mm")
             tol = t.chord_tolerance_rel * diagonal_mm
-        return MeshSettings(chord_tolerance_mm=tol, angle_deg=t.angle_deg,
+        return MeshSettings(chord_tolerance_mm=tol, angle_deg=t.angle_deg, angle_interior_deg=t.angle_interior_deg,
                             max_edge_length_mm=t.max_edge_length_mm, guarantee=t.guarantee,
                             max_triangles=t.max_triangles, max_seconds=t.max_seconds,
                             algo=t.mesh_algo, optimize=t.optimize, ideal=t.ideal)

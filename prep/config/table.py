@@ -95,6 +95,11 @@ TABLE: tuple[Setting, ...] = (
     Setting("angle_deg", "tessellation", "float", 20.0, range="(0, 90]",
             help="angular deflection between adjacent segments, degrees",
             flags=("--angle",), metavar="DEG", override=True),
+    Setting("angle_interior_deg", "tessellation", "float | None", None, range="(0, 180]",
+            help="angular deflection inside the faces (BRepMesh's interior angle), degrees; "
+                 "null: angle_deg. OCCT's own default is twice its edge angle: coarser "
+                 "interiors, fewer triangles where the angle and not the chord decides",
+            flags=("--angle-interior",), metavar="DEG", override=True),
     Setting("max_edge_length_mm", "tessellation", "float | None", None, range="(0, inf)",
             help="longest triangle edge, mm; null for no limit",
             flags=("--max-edge",), metavar="MM", override=True),

@@ -70,6 +70,8 @@ class MeshSettings:
     Attributes:
         chord_tolerance_mm: absolute chord (sag) error allowed, mm, > 0.
         angle_deg: angular deflection between adjacent segments, degrees, (0, 90].
+        angle_interior_deg: BRepMesh's angular deflection inside the faces, degrees, (0, 180],
+            or None for angle_deg.
         max_edge_length_mm: longest triangle edge allowed, mm, or None for no limit.
         guarantee: measure and refine faces until each holds the tolerance.
         max_triangles: the part's triangle budget; refinement stops there, and a request
@@ -86,6 +88,7 @@ class MeshSettings:
 
     chord_tolerance_mm: float
     angle_deg: float = 20.0
+    angle_interior_deg: float | None = None
     max_edge_length_mm: float | None = None
     guarantee: bool = True
     max_triangles: int = 5_000_000
@@ -172,7 +175,8 @@ EDGE_RESERVE = 0.1
 MIN_SIZE = 0.1
 
 
-def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = True) -> IMeshTools_Parameters:
+def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = True,
+            interior_rad: float | None = None) -> IMeshTools_Parameters:
     p = IMeshTools_Parameters()
     p.Deflection = 2.0 * (1.0 - EDGE_RESERVE) * deflection
     p.DeflectionInterior = deflection
@@ -183,7 +187,9 @@ def _params(deflection: float, angle_rad: float, algo: str, parallel: bool = Tru
     # against 8,312, wheel_assembly.step 184,782 against 266,744; as1-oc-214-mat.stp at
     # 0.03 mm 1,956 against 25,308 (its B-spline hole faces took 1,513 each).
     p.Angle = min(2.0 * angle_rad, math.pi)
-    p.AngleInterior = angle_rad
+    # Inside the faces BRepMesh takes AngleInterior as given (OCCT's own default is twice
+    # its Angle): `interior_rad` where the settings give one, else the edges' angle.
+    p.AngleInterior = angle_rad if interior_rad is None else interior_rad
     p.MeshAlgo = _ALGOS[algo]
     p.Relative = False
     p.InParallel = parallel
@@ -201,9 +207,9 @@ def _compound(faces) -> TopoDS_Compound:
     return comp
 
 
-def _run_mesher(shape, deflection, angle_rad, algo, parallel: bool = True) -> None:
+def _run_mesher(shape, deflection, angle_rad, algo, parallel: bool = True, interior_rad: float | None = None) -> None:
     try:
-        mesher = BRepMesh_IncrementalMesh(shape, _params(deflection, angle_rad, algo, parallel))
+        mesher = BRepMesh_IncrementalMesh(shape, _params(deflection, angle_rad, algo, parallel, interior_rad))
     except Exception as err:  # Standard_Failure from inside BRepMesh
         raise TessellationError(f"OCCT mesher failed ({err})") from err
     if not mesher.IsDone():
@@ -220,7 +226,7 @@ def _unmeshed(faces) -> list:
     return out
 
 
-def _mesh(shape, faces, deflection, angle_rad, algo) -> int:
+def _mesh(shape, faces, deflection, angle_rad, algo, interior_rad: float | None = None) -> int:
     """Mesh `shape` (whose faces include `faces`); where Delabella leaves a face with no
     triangles, mesh the shape again with Watson. Returns the number of faces that needed
     Watson.
@@ -231,12 +237,12 @@ def _mesh(shape, faces, deflection, angle_rad, algo) -> int:
     reuses a consistent triangulation) and reuses their edge polygons, so the faces stay
     conforming.
     """
-    _run_mesher(shape, deflection, angle_rad, algo)
+    _run_mesher(shape, deflection, angle_rad, algo, interior_rad=interior_rad)
     if algo == "watson":
         return 0
     missing = _unmeshed(faces)
     if missing:
-        _run_mesher(shape, deflection, angle_rad, "watson")
+        _run_mesher(shape, deflection, angle_rad, "watson", interior_rad=interior_rad)
     return len(missing)
 
 
@@ -785,6 +791,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
     t_start = time.perf_counter()
     tol = float(settings.chord_tolerance_mm)
     angle = math.radians(settings.angle_deg)
+    interior = None if settings.angle_interior_deg is None else math.radians(settings.angle_interior_deg)
     faces = proto.faces
     n_faces = len(faces)
     # Re-meshing must be explicit: BRepMesh keeps whatever triangulation is stored on the
@@ -798,7 +805,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         estimate = _check_budget(proto, tol, diagonal_mm, growth, settings)
 
     deflection = np.full(n_faces, tol)
-    _mesh(proto.shape, faces, tol, angle, settings.algo)
+    _mesh(proto.shape, faces, tol, angle, settings.algo, interior)
     t_mesh = time.perf_counter() - t_start
     meshes: list[_FaceMesh | None] = [_extract_face(f, c) for f, c in zip(faces, copy_triangulations(faces))]
 
@@ -865,7 +872,7 @@ def mesh_prototype(proto: CadPrototype, settings: MeshSettings,
         deflection = new_defl
         rounds += 1
         t0 = time.perf_counter()
-        redo = _remesh(faces, set(need_occt), adjacency, deflection, angle, settings.algo)
+        redo = _remesh(faces, set(need_occt), adjacency, deflection, angle, settings.algo, interior)
         t_mesh += time.perf_counter() - t0
         t0 = time.perf_counter()
         # BRepMesh may also replace a kept face's triangulation: compare fingerprints.
@@ -1052,7 +1059,7 @@ def _check_budget(proto, tol, diag, growth, settings) -> int:
     return estimate
 
 
-def _remesh(faces, over: set[int], adjacency, deflection, angle, algo) -> set[int]:
+def _remesh(faces, over: set[int], adjacency, deflection, angle, algo, interior_rad: float | None = None) -> set[int]:
     """Re-mesh the faces in `over` at their new deflection and their neighbours at theirs,
     keeping every shared edge conforming. Returns the faces re-meshed.
 
@@ -1079,7 +1086,7 @@ def _remesh(faces, over: set[int], adjacency, deflection, angle, algo) -> set[in
     levels = sorted({float(deflection[i]) for i in redo})
     for level in levels:
         members = [faces[i] for i in range(len(faces)) if deflection[i] <= level]
-        _mesh(_compound(members), members, level, angle, algo)
+        _mesh(_compound(members), members, level, angle, algo, interior_rad)
     return redo
 
 
