@@ -41,6 +41,17 @@ static double clamp_cos(double c) {
     return c;
 }
 
+/* -1 with a ValueError where one of the m indices is outside 0..n-1. */
+static int check_indices(const int64_t *idx, Py_ssize_t m, Py_ssize_t n, const char *what) {
+    for (Py_ssize_t i = 0; i < m; i++) {
+        if (idx[i] < 0 || idx[i] >= n) {
+            PyErr_Format(PyExc_ValueError, "%s %lld out of range", what, (long long)idx[i]);
+            return -1;
+        }
+    }
+    return 0;
+}
+
 /* triangle_checks(p, nor, uv, tris, out): see the file's head. */
 static PyObject *py_triangle_checks(PyObject *self, PyObject *args) {
     Py_buffer pb, nb, ub, tb, ob;
@@ -54,12 +65,7 @@ static PyObject *py_triangle_checks(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "triangle_checks: normals, uv or output too small");
         goto end;
     }
-    for (Py_ssize_t i = 0; i < 3 * t; i++) {
-        if (tris[i] < 0 || tris[i] >= n) {
-            PyErr_Format(PyExc_ValueError, "triangle vertex %lld out of range", (long long)tris[i]);
-            goto end;
-        }
-    }
+    if (check_indices(tris, 3 * t, n, "triangle vertex")) goto end;
     Py_BEGIN_ALLOW_THREADS
     for (Py_ssize_t i = 0; i < t; i++) {
         const int64_t ia = tris[3 * i], ib = tris[3 * i + 1], ic = tris[3 * i + 2];
@@ -133,18 +139,8 @@ static PyObject *py_covered(PyObject *self, PyObject *args) {
         PyErr_SetString(PyExc_ValueError, "covered: bad axis, order or output size");
         goto end;
     }
-    for (Py_ssize_t i = 0; i < 3 * t; i++) {
-        if (tris[i] < 0 || tris[i] >= n) {
-            PyErr_Format(PyExc_ValueError, "triangle vertex %lld out of range", (long long)tris[i]);
-            goto end;
-        }
-    }
-    for (Py_ssize_t i = 0; i < k; i++) {
-        if (srt[i] < 0 || srt[i] >= k) {
-            PyErr_SetString(PyExc_ValueError, "covered: order out of range");
-            goto end;
-        }
-    }
+    if (check_indices(tris, 3 * t, n, "triangle vertex")) goto end;
+    if (check_indices(srt, k, k, "covered: order index")) goto end;
     Py_BEGIN_ALLOW_THREADS
     const int other = 1 - ax;
     for (Py_ssize_t i = 0; i < t; i++) {
