@@ -390,3 +390,15 @@ def test_stalled_face_is_simplified_within_what_it_measures():
     assert n_b[over].sum() < 0.8 * n_a[over].sum()
     assert np.all(dev_b[over] <= dev_a[over] * (1 + 1e-9) + 1e-9)
     assert rb.max_deviation_mm <= ra.max_deviation_mm * (1 + 1e-9) + 1e-9
+
+
+def test_face_limit_keeps_a_face_over_the_request_at_its_deviation():
+    # Within the request: the request less the reserve, never below what the face measures;
+    # over it (a B-rep's looser tolerance, a stall): what it measures; no finite deviation:
+    # the face is left alone.
+    from prep.kernel.optimize import OPTIMIZE_RESERVE, face_limit
+
+    assert face_limit(0.1, 0.05) == pytest.approx((1 - OPTIMIZE_RESERVE) * 0.1)
+    assert face_limit(0.1, 0.095) == 0.095
+    assert face_limit(0.1, 2.4) == 2.4
+    assert face_limit(0.1, float("nan")) is None

@@ -46,6 +46,7 @@ keeps its mesh.
 
 from __future__ import annotations
 
+import math
 
 import numpy as np
 
@@ -100,13 +101,14 @@ PASS2_MAX_TRIANGLES = 5000
 SPREAD_FACTOR = 2.0
 
 
-def face_limit(target_mm: float, face_error_mm: float) -> float | None:
-    """The deviation a face may reach in this stage, mm: its target less the reserve, but
-    never below what it measures already; None for a face over its target (the guarantee
-    did not hold it: leave it alone)."""
-    if not face_error_mm <= target_mm:
+def face_limit(request_mm: float, face_error_mm: float) -> float | None:
+    """The deviation a face may reach in this stage, mm: the request less the reserve, but
+    never below what it measures already (so a face over the request, held to its B-rep's
+    looser tolerance or stalled over its target, may keep its deviation and not grow);
+    None for a face without a finite measured deviation (leave it alone)."""
+    if not math.isfinite(face_error_mm):
         return None
-    return max((1.0 - OPTIMIZE_RESERVE) * target_mm, face_error_mm)
+    return max((1.0 - OPTIMIZE_RESERVE) * request_mm, face_error_mm)
 
 
 def locked_vertices(tris: np.ndarray, n: int, unique=None) -> np.ndarray:
@@ -141,9 +143,9 @@ def _topology_changed(cand, n, edges, tri_edge, open_before) -> np.ndarray:
     # searchsorted each way: np.isin and np.setdiff1d sort them again (0.15 s of the
     # rim's 1.6 s stage at 0.01 mm).
     keys = edges[:, 0] * n + edges[:, 1]
-    wrong = (use > 2) | ((use == 1) != _member(keys, open_before))
+    wrong = (use > 2) | ((use == 1) != _find_sorted(open_before, keys)[0])
     bad = wrong[tri_edge].any(axis=1)
-    lost = open_before[~_member(open_before, keys[use == 1])]
+    lost = open_before[~_find_sorted(keys[use == 1], open_before)[0]]
     if len(lost):
         ends = np.zeros(n, dtype=bool)
         ends[np.concatenate([lost // n, lost % n])] = True
@@ -151,11 +153,12 @@ def _topology_changed(cand, n, edges, tri_edge, open_before) -> np.ndarray:
     return bad
 
 
-def _member(q: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """(len(q),) bool: which of q are in `keys`, a sorted int64 array."""
-    if len(keys) == 0:
-        return np.zeros(len(q), dtype=bool)
-    return keys[np.minimum(np.searchsorted(keys, q), len(keys) - 1)] == q
+def _find_sorted(keys: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(hit (len(q),) bool, index (len(q),) int64): which of q are in `keys`, a sorted
+    int64 array, and where (the index is meaningless where hit is False)."""
+    i = np.minimum(np.searchsorted(keys, q), max(len(keys) - 1, 0))
+    hit = (keys[i] == q) if len(keys) else np.zeros(len(q), dtype=bool)
+    return hit, i
 
 
 def _tri_keys(tris: np.ndarray, n: int) -> np.ndarray:
@@ -269,18 +272,12 @@ class _Measured:
         o = np.argsort(self.ek, kind="stable")
         self.ek, self.ed = self.ek[o], self.ed[o]
 
-    @staticmethod
-    def _find(keys, q):
-        i = np.minimum(np.searchsorted(keys, q), max(len(keys) - 1, 0))
-        hit = (keys[i] == q) if len(keys) else np.zeros(len(q), dtype=bool)
-        return hit, i
-
     def lookup(self, face, fm: _FaceMesh, tris, edges):
         """(centroid (t,), interior max (t,), midpoint (e,)) deviations for `tris` and
         `edges`, measuring (`distances`) those not seen yet; None without a surface."""
         tk, ek = self._tkey(tris), self._ekey(edges)
-        th, ti = self._find(self.tk, tk)
-        eh, ei = self._find(self.ek, ek)
+        th, ti = _find_sorted(self.tk, tk)
+        eh, ei = _find_sorted(self.ek, ek)
         new_t, new_e = np.flatnonzero(~th), np.flatnonzero(~eh)
         # A triangle twice in one candidate cannot be (the open-edge check ran first),
         # but an edge key may repeat nowhere either: unique_edges gave them.
@@ -300,8 +297,8 @@ class _Measured:
             self.ek = np.concatenate([self.ek, ek[new_e]])
             self.ed = np.concatenate([self.ed, mid])
             self._sort()
-            _, ti = self._find(self.tk, tk)
-            _, ei = self._find(self.ek, ek)
+            _, ti = _find_sorted(self.tk, tk)
+            _, ei = _find_sorted(self.ek, ek)
         return self.tc[ti], self.ti[ti], self.ed[ei]
 
 
@@ -479,7 +476,7 @@ def optimize_face(face, fm: _FaceMesh, limit_mm: float, angle_deg: float,
             bad |= chk[:, 2] < min_angle
             bad |= chk[:, 3] > spread
             if len(folds):
-                bad &= ~_member(_tri_keys(cand, n), folds)  # a fold kept as BRepMesh made it
+                bad &= ~_find_sorted(folds, _tri_keys(cand, n))[0]  # a fold kept as BRepMesh made it
             if max_edge_mm:
                 long = np.linalg.norm(p[edges[:, 0]] - p[edges[:, 1]], axis=1) > max_edge_mm
                 bad |= long[tri_edge].any(axis=1)

@@ -973,11 +973,13 @@ def _optimize(faces, meshes, measured, tol: float, settings: MeshSettings) -> in
         if m is None or not measured[i]:
             continue
         err = float(m.deviations.max(initial=0.0))
-        # A face over the request keeps its deviation, never grows: one held to its B-rep's
-        # looser tolerance does not grow to it, and one whose refinement stalled over its
-        # target is still simplified within what it measures (hammer.iges at 1 mm: its
-        # stalled face 19 from 1,218 to 516 triangles; skipped before).
-        limit = err if err > tol else face_limit(tol, err)
+        # A face over the request keeps its deviation, never grows (`face_limit`): one held
+        # to its B-rep's looser tolerance does not grow to it, and one whose refinement
+        # stalled over its target is still simplified within what it measures (hammer.iges
+        # at 1 mm: its stalled face 19 from 1,218 to 516 triangles; skipped before).
+        limit = face_limit(tol, err)
+        if limit is None:
+            continue
         meshes[i], k = optimize_face(faces[i], m, limit, settings.angle_deg, settings.max_edge_length_mm,
                                      ceiling_mm=tol if err <= tol else err)
         removed += k
